@@ -1,0 +1,115 @@
+"""Backbone configuration: SimLingo's shape (InternVL2-1B = InternViT → pixel shuffle → projector → Qwen2).
+
+A `BackboneConfig` fully determines a backbone's architecture; with a seed it determines its weights too.
+Presets are built here, never downloaded. Numbers are SimLingo's / InternVL2-1B's (see DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    hidden_size: int  # InternViT width (1024 for InternViT-300M)
+    num_layers: int
+    num_heads: int
+    intermediate_size: int  # MLP width
+    image_size: int = 448  # tile side, pixels
+    patch_size: int = 14  # → (448/14)² = 1024 patches per tile
+    layer_norm_eps: float = 1e-6
+
+
+@dataclass(frozen=True)
+class LanguageConfig:
+    hidden_size: int  # d: the gate's input size (896 for Qwen2-0.5B)
+    num_layers: int
+    num_heads: int
+    num_kv_heads: int
+    intermediate_size: int  # FFN width
+    vocab_size: int  # embedding rows; ≥ the tokenizer's vocabulary
+    rms_norm_eps: float = 1e-6
+    rope_theta: float = 1_000_000.0
+    max_position_embeddings: int = 32768
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    name: str
+    vision: VisionConfig
+    language: LanguageConfig
+    downsample_ratio: float = 0.5  # pixel shuffle: 1024 patches → 256 tokens per tile, 4× channels
+    tile_grid: tuple[int, int] = (2, 1)  # (cols, rows) for the 1024×512 camera; other aspects: see preprocess
+    crop_bottom_fraction: float = 4.8 / 16  # rows cut from the bottom of the camera image
+    num_path_queries: int = 20  # path points ~1 m apart
+    num_speed_queries: int = 10  # positions at 0.25 s steps
+    target_point_hidden: tuple[int, int] = (256, 512)  # MLP 2→256→ReLU→512→ReLU→d
+    max_new_tokens: int = 100  # language mode budget
+    seed: int = 0  # weights are a function of (config, seed)
+
+    @property
+    def tokens_per_tile(self) -> int:
+        side = self.vision.image_size // self.vision.patch_size
+        return int(side * self.downsample_ratio) ** 2
+
+    @property
+    def num_queries(self) -> int:
+        return self.num_path_queries + self.num_speed_queries
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "BackboneConfig":
+        data = dict(data)
+        try:
+            vision = VisionConfig(**data.pop("vision"))
+            language = LanguageConfig(**data.pop("language"))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"backbone config: {exc}") from exc
+        for key in ("tile_grid", "target_point_hidden"):
+            if key in data:
+                data[key] = tuple(data[key])
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"backbone config: unknown fields {unknown}")
+        return cls(vision=vision, language=language, **data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+# InternViT-300M + Qwen2-0.5B: SimLingo's full dimensions (random weights: for compute measurements).
+SIMLINGO_1B = BackboneConfig(
+    name="simlingo-1b",
+    vision=VisionConfig(hidden_size=1024, num_layers=24, num_heads=16, intermediate_size=4096),
+    language=LanguageConfig(
+        hidden_size=896, num_layers=24, num_heads=14, num_kv_heads=2, intermediate_size=4864, vocab_size=151_655
+    ),
+)
+
+# The embedded default: real shapes where they matter (448² tiles, 256 tokens/tile, d = 896 so that
+# gates for SimLingo's hidden state plug in), small everywhere else so it runs fast on 2 CPU cores.
+TINY = BackboneConfig(
+    name="tiny",
+    vision=VisionConfig(hidden_size=192, num_layers=2, num_heads=3, intermediate_size=768),
+    language=LanguageConfig(
+        hidden_size=896, num_layers=2, num_heads=14, num_kv_heads=2, intermediate_size=1024, vocab_size=1024
+    ),
+)
+
+PRESETS: dict[str, BackboneConfig] = {c.name: c for c in (TINY, SIMLINGO_1B)}
+
+
+def preset(name: str, *, seed: int = 0) -> BackboneConfig:
+    """The named preset with the given weight seed."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown backbone preset {name!r}; known: {sorted(PRESETS)} or a directory")
+    return dataclasses.replace(PRESETS[name], seed=seed)
+
+
+__all__ = ["BackboneConfig", "VisionConfig", "LanguageConfig", "PRESETS", "preset", "TINY", "SIMLINGO_1B"]

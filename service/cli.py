@@ -1,0 +1,54 @@
+"""The `bluevla` console script: one argparse tree, each subcommand registered by a light module.
+
+Registration modules only build parsers; the heavy imports (torch, fastapi, highway-env) happen inside
+the handler a subcommand runs, so `bluevla sim --help` does not load a model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Each module's `register(subparsers)` adds its subcommand(s) and sets `func` on them.
+COMMAND_MODULES = (
+    "service.serve_cli",  # serve
+    "models.bench_cli",  # bench-model
+    "models.gate_cli",  # gate import-blue | train | export | calibrate
+    "models.analyze_cli",  # analyze results | impact
+    "clients.sim_cli",  # sim
+    "clients.loadtest_cli",  # loadtest
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bluevla", description="Gated VLA driving inference (BLUE method).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:  # a real missing dependency inside the module: say so
+                raise
+            continue  # that command group is not part of this build
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (FileNotFoundError, ValueError) as exc:  # user errors: one line naming the file or flag
+        print(f"bluevla {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

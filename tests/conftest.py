@@ -1,0 +1,31 @@
+"""Shared fixtures. Tests build small real models themselves; released artifacts come from ../shared."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing in the suite may reach a model hub
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("BLUEVLA_SHARED", REPO.parent / "shared"))
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """../shared/data: the released BLUE gate, a Bench2Drive result file, routes, ability lists."""
+    data = SHARED / "data"
+    if not data.is_dir():
+        pytest.skip(f"released artifacts not found at {data} (set BLUEVLA_SHARED to the shared/ folder)")
+    return data
+
+
+@pytest.fixture(scope="session")
+def tiny_policy():
+    """The embedded default policy (tiny backbone, default gate), built once per test session."""
+    from models import load_policy
+
+    return load_policy(backbone="tiny")
