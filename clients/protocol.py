@@ -1,0 +1,403 @@
+"""The wire protocol: observation and result schemas, the msgpack-numpy codec, JSON images, errors that name fields.
+
+`service/` imports this module and the clients build on it, so it stays light (numpy, pydantic, msgpack; no
+image library: JPEG/PNG bytes pass through to the policy, and `encode_png` is written with zlib).
+
+msgpack arrays are encoded exactly as openpi's `msgpack_numpy`: `{b"__ndarray__": True, b"data": bytes,
+b"dtype": str, b"shape": tuple}` (numpy scalars as `{b"__npgeneric__": True, ...}`), so openpi's client and
+server codecs read what this one writes and the reverse. Keys may also be str. Object, void and complex dtypes are
+refused in both directions: nothing here ever unpickles.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import math
+import struct
+import zlib
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+PROTOCOL_VERSION = "1"
+MODES: tuple[str, ...] = ("gate", "language", "direct")
+CONTENT_TYPE_JSON = "application/json"
+CONTENT_TYPE_MSGPACK = "application/msgpack"
+MSGPACK_CONTENT_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+MAX_IMAGE_SIDE = 8192  # pixels; anything larger is refused before it reaches the model
+MAX_ABS_SPEED = 1000.0  # m/s; keeps the prompt's number formatting bounded
+_JPEG_MAGIC = b"\xff\xd8\xff"
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_REFUSED_DTYPE_KINDS = ("O", "V", "c")  # object (pickle), void/structured, complex
+
+
+class ProtocolError(ValueError):
+    """A request the protocol refuses. `field` names the offending key (None for the whole body)."""
+
+    def __init__(self, kind: str, message: str, field: str | None = None, status: int = 422):
+        super().__init__(f"{field}: {message}" if field else message)
+        self.kind = kind  # malformed_json | malformed_msgpack | missing_field | invalid_field | unknown_mode | invalid_image
+        self.field = field
+        self.message = message
+        self.status = status  # HTTP status the service answers with
+
+    def to_wire(self, request_id: str | None = None) -> dict[str, Any]:
+        return error_to_wire(self.kind, str(self), field=self.field, status=self.status, request_id=request_id)
+
+
+def error_to_wire(
+    kind: str, message: str, *, field: str | None = None, status: int = 400, request_id: str | None = None
+) -> dict[str, Any]:
+    """The error body every endpoint uses (HTTP JSON body, WebSocket text frame, SSE `error` event)."""
+    return {"error": {"kind": kind, "message": message, "field": field, "status": status, "request_id": request_id}}
+
+
+# ---------------------------------------------------------------- msgpack-numpy (openpi's encoding)
+
+
+class _MalformedArray:
+    """Stands in for an ndarray dict that does not describe a valid array, so the field can be named later."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_DTYPE_KINDS:
+        raise ValueError(f"unsupported dtype for the wire: {obj.dtype}")
+    if isinstance(obj, np.ndarray):
+        obj = np.ascontiguousarray(obj)
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot encode {type(obj).__name__} as msgpack")
+
+
+def _get(obj: Mapping, key: str) -> Any:
+    return obj[key] if key in obj else obj.get(key.encode())
+
+
+def _decode_ndarray(obj: Mapping) -> np.ndarray | _MalformedArray:
+    try:
+        dtype = np.dtype(_get(obj, "dtype"))
+        shape = tuple(int(s) for s in _get(obj, "shape"))
+        data = _get(obj, "data")
+    except (TypeError, ValueError) as exc:
+        return _MalformedArray(f"bad ndarray header ({exc})")
+    if dtype.kind in _REFUSED_DTYPE_KINDS:
+        return _MalformedArray(f"dtype {dtype} is not allowed on the wire")
+    if not isinstance(data, (bytes, bytearray)) or any(s < 0 for s in shape):
+        return _MalformedArray("ndarray data must be bytes and its shape non-negative")
+    expected = math.prod(shape) * dtype.itemsize
+    if len(data) != expected:
+        return _MalformedArray(f"ndarray data is {len(data)} bytes, shape {shape} of {dtype} needs {expected}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # copy: writable, owns its memory
+
+
+def _object_hook(obj: dict) -> Any:
+    if "__ndarray__" in obj or b"__ndarray__" in obj:
+        return _decode_ndarray(obj)
+    if "__npgeneric__" in obj or b"__npgeneric__" in obj:
+        try:
+            dtype = np.dtype(_get(obj, "dtype"))
+            if dtype.kind in _REFUSED_DTYPE_KINDS:
+                return _MalformedArray(f"dtype {dtype} is not allowed on the wire")
+            return dtype.type(_get(obj, "data"))
+        except (TypeError, ValueError) as exc:
+            return _MalformedArray(f"bad numpy scalar ({exc})")
+    return obj
+
+
+def packb(obj: Any) -> bytes:
+    """msgpack with numpy arrays and scalars encoded as openpi's codec does."""
+    return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
+
+
+def unpackb(data: bytes, *, strict: bool = True) -> Any:
+    """Inverse of `packb`. With strict=False a malformed array stays a placeholder that `parse_observation`
+    reports under its field name; with strict=True it raises ProtocolError at once."""
+    try:
+        obj = msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=False)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # msgpack raises several unrelated types for garbage input
+        raise ProtocolError("malformed_msgpack", f"body is not valid msgpack ({type(exc).__name__}: {exc})",
+                            status=400) from None
+    if strict:
+        _raise_on_malformed(obj, None)
+    return obj
+
+
+def _raise_on_malformed(obj: Any, where: str | None) -> None:
+    if isinstance(obj, _MalformedArray):
+        raise ProtocolError("malformed_msgpack", obj.reason, field=where, status=400)
+    if isinstance(obj, dict):
+        for key, value in obj.items():
+            _raise_on_malformed(value, f"{where}.{key}" if where else str(key))
+    elif isinstance(obj, (list, tuple)):
+        for i, value in enumerate(obj):
+            _raise_on_malformed(value, f"{where}[{i}]" if where else f"[{i}]")
+
+
+def loads_json(body: bytes | str) -> Any:
+    """JSON body → object; NaN/Infinity literals are read so that validation can name the field they sit in."""
+    try:
+        return json.loads(body)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ProtocolError("malformed_json", f"body is not valid JSON ({exc})", status=400) from None
+
+
+# ---------------------------------------------------------------- images
+
+
+def encode_png(rgb: np.ndarray, level: int = 1) -> bytes:
+    """uint8 (H, W, 3) RGB → PNG bytes (zlib only, no image library)."""
+    rgb = np.ascontiguousarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"image: expected uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    h, w, _ = rgb.shape
+    rows = np.concatenate([np.zeros((h, 1), np.uint8), rgb.reshape(h, w * 3)], axis=1)  # filter byte 0 per row
+
+    def chunk(tag: bytes, payload: bytes) -> bytes:
+        return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload))
+
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8-bit RGB, no interlace
+    return _PNG_MAGIC + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + chunk(
+        b"IEND", b"")
+
+
+def image_to_base64(image: np.ndarray | bytes) -> str:
+    """For JSON requests: PNG-encode an RGB array (or pass JPEG/PNG bytes) and base64 it."""
+    data = image if isinstance(image, (bytes, bytearray)) else encode_png(image)
+    return base64.b64encode(bytes(data)).decode("ascii")
+
+
+def _validate_image(value: Any, *, from_json: bool) -> np.ndarray | bytes:
+    if isinstance(value, _MalformedArray):
+        raise ProtocolError("invalid_field", value.reason, field="image")
+    if isinstance(value, str):
+        if not from_json:
+            raise ProtocolError("invalid_image", "expected a uint8 (H, W, 3) array or JPEG/PNG bytes, got a string",
+                                field="image")
+        text = value.split(",", 1)[1] if value.startswith("data:") else value  # tolerate a data URL
+        try:
+            value = base64.b64decode(text, validate=True)
+        except (binascii.Error, ValueError):
+            raise ProtocolError("invalid_image", "not valid base64", field="image") from None
+    if isinstance(value, (bytes, bytearray)):
+        data = bytes(value)
+        if not (data.startswith(_JPEG_MAGIC) or data.startswith(_PNG_MAGIC)):
+            raise ProtocolError("invalid_image", f"bytes are neither JPEG nor PNG ({len(data)} bytes)", field="image")
+        return data
+    if isinstance(value, np.ndarray):
+        if value.dtype != np.uint8:
+            raise ProtocolError("invalid_image", f"dtype must be uint8, got {value.dtype}", field="image")
+        if value.ndim != 3 or value.shape[2] != 3:
+            raise ProtocolError("invalid_image", f"shape must be (H, W, 3) RGB, got {value.shape}", field="image")
+        if not (1 <= value.shape[0] <= MAX_IMAGE_SIDE and 1 <= value.shape[1] <= MAX_IMAGE_SIDE):
+            raise ProtocolError("invalid_image", f"size {value.shape[:2]} outside 1..{MAX_IMAGE_SIDE} px",
+                                field="image")
+        return value
+    kind = "base64 JPEG/PNG string" if from_json else "uint8 (H, W, 3) array or JPEG/PNG bytes"
+    raise ProtocolError("invalid_image", f"expected a {kind}, got {type(value).__name__}", field="image")
+
+
+def _validate_target_points(value: Any) -> np.ndarray:
+    if isinstance(value, _MalformedArray):
+        raise ProtocolError("invalid_field", value.reason, field="target_points")
+    try:
+        points = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ProtocolError("invalid_field", "must be numbers, shape (2, 2)", field="target_points") from None
+    if points.shape != (2, 2):
+        raise ProtocolError("invalid_field", f"shape must be (2, 2), got {points.shape}", field="target_points")
+    if not np.isfinite(points).all():
+        raise ProtocolError("invalid_field", "must be finite (got NaN or inf)", field="target_points")
+    return points.astype(np.float32)
+
+
+# ---------------------------------------------------------------- observation
+
+
+class Ego(BaseModel):
+    """The ego state as the client reports it: world metres, radians, m/s, m/s² (recorded, fed to kinematic gates)."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore")
+    x: float = Field(0.0, allow_inf_nan=False)
+    y: float = Field(0.0, allow_inf_nan=False)
+    yaw: float = Field(0.0, allow_inf_nan=False)
+    speed: float = Field(0.0, allow_inf_nan=False)
+    acceleration: float = Field(0.0, allow_inf_nan=False)
+    steer: float = Field(0.0, allow_inf_nan=False, ge=-1.0, le=1.0)
+
+
+class Observation(BaseModel):
+    """One frame a client asks about. `image` is a uint8 (H, W, 3) RGB array or JPEG/PNG bytes."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore", arbitrary_types_allowed=True)
+    image: Any  # np.ndarray (H, W, 3) uint8 | bytes; checked by parse_observation
+    speed: float = Field(allow_inf_nan=False, ge=-MAX_ABS_SPEED, le=MAX_ABS_SPEED)  # m/s
+    target_points: Any  # np.ndarray (2, 2) float32, ego frame metres, x forward, y left
+    mode: Literal["gate", "language", "direct"] = "gate"
+    route_id: str | None = Field(None, max_length=256)
+    frame: int | None = Field(None, ge=0)
+    seed: int | None = None
+    ego: Ego | None = None
+    record: bool = False  # per-frame opt-in to feature recording
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars (openpi packs them as __npgeneric__) → Python scalars, so pydantic sees plain numbers."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return value.item()
+    return value
+
+
+def parse_observation(obj: Any, *, from_json: bool = False) -> Observation:
+    """A decoded request body → Observation, or ProtocolError naming the first bad field."""
+    if not isinstance(obj, Mapping):
+        raise ProtocolError("invalid_field", f"body must be a map of observation keys, got {type(obj).__name__}")
+    raw = {(k.decode() if isinstance(k, bytes) else str(k)): v for k, v in obj.items()}
+    for key in ("image", "speed", "target_points"):
+        if key not in raw or raw[key] is None:
+            raise ProtocolError("missing_field", "required", field=key)
+    mode = _plain(raw.get("mode", "gate"))
+    if isinstance(mode, bytes):
+        mode = mode.decode(errors="replace")
+    if mode is None:
+        mode = "gate"
+    if mode not in MODES:
+        raise ProtocolError("unknown_mode", f"must be one of {'|'.join(MODES)}, got {mode!r}", field="mode")
+    for key, value in raw.items():
+        if isinstance(value, _MalformedArray):
+            raise ProtocolError("invalid_field", value.reason, field=key)
+    fields = {k: _plain(v) for k, v in raw.items() if k not in ("image", "target_points")}
+    fields["mode"] = mode
+    if isinstance(fields.get("ego"), Mapping):
+        fields["ego"] = {(k.decode() if isinstance(k, bytes) else k): _plain(v) for k, v in fields["ego"].items()}
+    if isinstance(fields.get("route_id"), int) and not isinstance(fields["route_id"], bool):
+        fields["route_id"] = str(fields["route_id"])
+    if isinstance(fields.get("speed"), bool):
+        raise ProtocolError("invalid_field", "must be a number (m/s), got a bool", field="speed")
+    image = _validate_image(raw["image"], from_json=from_json)
+    target_points = _validate_target_points(raw["target_points"])
+    try:
+        return Observation(image=image, target_points=target_points, **fields)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"]) or None
+        kind = "missing_field" if first["type"] == "missing" else "invalid_field"
+        raise ProtocolError(kind, f"{first['msg']} (got {first.get('input')!r:.60})", field=field) from None
+
+
+def observation_to_wire(
+    image: np.ndarray | bytes,
+    speed: float,
+    target_points: np.ndarray,
+    *,
+    mode: str = "gate",
+    binary: bool = True,
+    **optional: Any,
+) -> dict[str, Any]:
+    """Build a request body: binary=True for msgpack (`packb` it), False for JSON (image PNG/base64 encoded).
+    `optional` takes route_id, frame, seed, ego (dict), record; None values are left out."""
+    points = np.asarray(target_points, dtype=np.float32)
+    body: dict[str, Any] = {
+        "image": image if binary else image_to_base64(image),
+        "speed": float(speed),
+        "target_points": points if binary else points.tolist(),
+        "mode": mode,
+    }
+    body.update({k: v for k, v in optional.items() if v is not None})
+    return body
+
+
+# ---------------------------------------------------------------- result
+
+
+def result_to_wire(
+    decision: Any,
+    request_id: str,
+    *,
+    binary: bool = True,
+    server_timing: Mapping[str, float] | None = None,
+    route_id: str | None = None,
+    frame: int | None = None,
+) -> dict[str, Any]:
+    """A `models.types.Decision` → reply dict. Arrays stay float32 ndarrays for msgpack, lists for JSON.
+    `server_timing` is ms per stage (`<stage>_ms`), `total_ms` and `queue_ms`; by default the policy's timings."""
+    route = np.asarray(decision.route, dtype=np.float32)
+    speed_wps = np.asarray(decision.speed_wps, dtype=np.float32)
+    timing = dict(server_timing) if server_timing is not None else {
+        f"{k}_ms": float(v) for k, v in decision.timings.items()}
+    reply: dict[str, Any] = {
+        "route": route if binary else route.tolist(),
+        "speed_wps": speed_wps if binary else speed_wps.tolist(),
+        "text": decision.text or "",
+        "gate_prob": float(decision.gate_prob),
+        "language": bool(decision.language),
+        "branch": "language" if decision.language else "direct",
+        "mode": str(decision.mode),
+        "generated_tokens": int(decision.generated_tokens),
+        "server_timing": timing,
+        "request_id": request_id,
+        "protocol_version": PROTOCOL_VERSION,
+    }
+    if route_id is not None:
+        reply["route_id"] = route_id
+    if frame is not None:
+        reply["frame"] = frame
+    return reply
+
+
+class Result(BaseModel):
+    """A reply as a client reads it back (JSON lists or msgpack arrays become float32 ndarrays)."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore", arbitrary_types_allowed=True)
+    route: Any  # np.ndarray (20, 2) float32, ego frame metres
+    speed_wps: Any  # np.ndarray (10, 2) float32, positions at 0.25 s steps
+    text: str = ""
+    gate_prob: float
+    language: bool
+    branch: str = ""
+    mode: str
+    generated_tokens: int = 0
+    server_timing: dict[str, float] = Field(default_factory=dict)
+    request_id: str = ""
+    route_id: str | None = None
+    frame: int | None = None
+
+
+def parse_result(obj: Mapping[str, Any]) -> Result:
+    """A reply dict (JSON or msgpack) → Result. An error body raises ProtocolError with the server's message."""
+    if "error" in obj:
+        err = obj["error"]
+        raise ProtocolError(err.get("kind", "error"), err.get("message", str(err)), field=err.get("field"),
+                            status=int(err.get("status", 500)))
+    fields = {k: _plain(v) for k, v in obj.items() if k not in ("route", "speed_wps")}
+    route = np.asarray(obj["route"], dtype=np.float32)
+    speed_wps = np.asarray(obj["speed_wps"], dtype=np.float32)
+    return Result(route=route, speed_wps=speed_wps, **fields)
+
+
+class ServerMetadata(BaseModel):
+    """What `/v1/ws` sends on connect (openpi's metadata dict) and `/v1/info` includes."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+    server: str = "bluevla"
+    protocol_version: str = PROTOCOL_VERSION
+    backbone: str
+    image_size: list[int]  # [H, W] the camera frame the backbone expects
+    gate_kind: str
+    gate_sha256: str | None
+    threshold: float
+    hidden_size: int
+    modes: list[str] = Field(default_factory=lambda: list(MODES))
+    version: str = ""
