@@ -1,0 +1,58 @@
+"""bluevla's models: pure computation (no web stack). Entry point: `load_policy`."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
+
+if TYPE_CHECKING:
+    from .policy import Policy
+
+
+def load_policy(
+    backbone: str | Path = "tiny",
+    gate: str | Path | None = None,
+    threshold: float | None = None,
+    *,
+    gate_kind: str = "mlp",
+    seed: int = 0,
+    max_new_tokens: int | None = None,
+    calibration_frames: int | None = None,
+    **gate_params,
+) -> "Policy":
+    """A ready policy: backbone (preset name or directory) + gate (ONNX file, a baseline kind, or the default).
+
+    With `gate_kind="mlp"` and no `gate`, the embedded default gate is built: untrained, its threshold
+    calibrated so about 20% of synthetic road frames take language (unless `threshold` is given).
+    """
+    import torch
+
+    from .backbone import load_backbone
+    from .default_gate import build_default_gate, calibration_hidden_states
+    from .gate import load_onnx_gate
+    from .policy import Policy
+
+    torch.set_grad_enabled(False)
+    model = load_backbone(backbone, seed=seed)
+    if gate_kind == "mlp":
+        if gate is not None:
+            gate_obj = load_onnx_gate(gate, threshold=threshold)
+        else:
+            if calibration_frames is None:
+                n_params = sum(p.numel() for p in model.parameters())
+                calibration_frames = 16 if n_params < 200e6 else 3
+            hidden = calibration_hidden_states(model, calibration_frames)
+            gate_obj = build_default_gate(hidden, seed=seed)
+            if threshold is not None:
+                gate_obj.threshold = float(threshold)
+    else:
+        if gate is not None:
+            raise ValueError(f"gate: a gate file is only used with gate kind 'mlp', not {gate_kind!r}")
+        from .gate_baselines import make_baseline_gate
+
+        if threshold is not None:
+            gate_params["threshold"] = threshold
+        gate_obj = make_baseline_gate(gate_kind, **gate_params)
+    return Policy(model, gate_obj, max_new_tokens=max_new_tokens)

@@ -1,0 +1,161 @@
+"""The frozen VLA backbone of SimLingo's shape, from transformers' native InternVL and Qwen2 classes.
+
+`SimLingoBackbone` = InternVLForConditionalGeneration (InternViT → pixel shuffle 0.5 → LayerNorm/Linear/GELU/Linear
+projector → Qwen2 with LM head) + SimLingo's adaptors: the target-point MLP, 30 action queries and two heads.
+Built from a `BackboneConfig` and a seed (bit-identical on one machine), or loaded from a directory.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_model, save_model
+from tokenizers import Tokenizer
+from torch import nn
+from transformers import InternVLConfig, InternVLForConditionalGeneration, InternVLVisionConfig, Qwen2Config
+
+from .config import BackboneConfig, preset
+from .tokenizer import EOS, IMG_CONTEXT, TARGET_POINT, build_tokenizer, load_tokenizer
+
+CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE = "bluevla_backbone.json", "model.safetensors", "tokenizer.json"
+
+
+def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
+    v, t = cfg.vision, cfg.language
+    vision = InternVLVisionConfig(
+        hidden_size=v.hidden_size,
+        num_hidden_layers=v.num_layers,
+        num_attention_heads=v.num_heads,
+        intermediate_size=v.intermediate_size,
+        image_size=[v.image_size, v.image_size],
+        patch_size=[v.patch_size, v.patch_size],
+        layer_norm_eps=v.layer_norm_eps,
+        use_mean_pooling=False,
+    )
+    text = Qwen2Config(
+        hidden_size=t.hidden_size,
+        num_hidden_layers=t.num_layers,
+        num_attention_heads=t.num_heads,
+        num_key_value_heads=t.num_kv_heads,
+        intermediate_size=t.intermediate_size,
+        vocab_size=t.vocab_size,
+        rms_norm_eps=t.rms_norm_eps,
+        rope_parameters={"rope_type": "default", "rope_theta": t.rope_theta},
+        max_position_embeddings=t.max_position_embeddings,
+        tie_word_embeddings=True,  # as Qwen2-0.5B
+    )
+    return InternVLConfig(
+        vision_config=vision,
+        text_config=text,
+        image_token_id=image_token_id,
+        image_seq_length=cfg.tokens_per_tile,
+        downsample_ratio=cfg.downsample_ratio,
+        projector_hidden_act="gelu",
+        vision_feature_layer=-1,
+        vision_feature_select_strategy="default",  # drop the CLS token
+        tie_word_embeddings=True,
+    )
+
+
+class SimLingoBackbone(nn.Module):
+    """All weights of one backbone. Stages (vision, prefill, decoding) are methods over plain tensors."""
+
+    def __init__(self, cfg: BackboneConfig, tokenizer: Tokenizer):
+        super().__init__()
+        self.cfg, self.tokenizer = cfg, tokenizer
+        if tokenizer.get_vocab_size() > cfg.language.vocab_size:
+            raise ValueError(
+                f"tokenizer has {tokenizer.get_vocab_size()} tokens but the model only {cfg.language.vocab_size}"
+            )
+        self.image_token_id = tokenizer.token_to_id(IMG_CONTEXT)
+        self.target_token_id = tokenizer.token_to_id(TARGET_POINT)
+        self.eos_token_id = tokenizer.token_to_id(EOS)
+        self.vlm = InternVLForConditionalGeneration(_hf_config(cfg, self.image_token_id))
+        d = cfg.language.hidden_size
+        h1, h2 = cfg.target_point_hidden
+        self.target_point_mlp = nn.Sequential(nn.Linear(2, h1), nn.ReLU(), nn.Linear(h1, h2), nn.ReLU(), nn.Linear(h2, d))
+        self.action_queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)  # (30, d): 20 path, 10 speed
+        self.path_head = nn.Sequential(nn.Linear(d, 512), nn.SiLU(), nn.Linear(512, 256), nn.SiLU(), nn.Linear(256, 2))
+        self.speed_head = nn.Sequential(nn.Linear(d, 256), nn.SiLU(), nn.Linear(256, 2))
+        self.eval().requires_grad_(False)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.cfg.language.hidden_size
+
+    @property
+    def language_model(self) -> nn.Module:
+        return self.vlm.model.language_model  # Qwen2Model: output is post-norm
+
+    def embed_tokens(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.language_model.embed_tokens(ids)
+
+    def image_features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(n_tiles, 3, S, S) → (n_tiles · 256, d) projected image tokens."""
+        out = self.vlm.model.get_image_features(
+            pixel_values=pixels, vision_feature_layer=-1, vision_feature_select_strategy="default"
+        )
+        return out.pooler_output.reshape(-1, self.hidden_size)
+
+    def logits(self, hidden: torch.Tensor) -> torch.Tensor:
+        """(…, d) → (…, n_tokenizer): LM-head logits restricted to ids the tokenizer can decode."""
+        return self.vlm.lm_head(hidden)[..., : self.tokenizer.get_vocab_size()]
+
+    def action_from_queries(self, query_hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(30, d) query outputs → route (20, 2), speed_wps (10, 2): per-step offsets, cumulatively summed."""
+        n_path = self.cfg.num_path_queries
+        route = self.path_head(query_hidden[:n_path]).cumsum(dim=0)
+        speed_wps = self.speed_head(query_hidden[n_path:]).cumsum(dim=0)
+        return route, speed_wps
+
+
+def build_backbone(cfg: BackboneConfig) -> SimLingoBackbone:
+    """Random weights, a function of (cfg, cfg.seed) only."""
+    torch.manual_seed(cfg.seed)
+    return SimLingoBackbone(cfg, build_tokenizer())
+
+
+def save_backbone(model: SimLingoBackbone, directory: str | Path) -> Path:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / CONFIG_FILE).write_text(model.cfg.to_json() + "\n")
+    model.tokenizer.save(str(directory / TOKENIZER_FILE))
+    save_model(model, str(directory / WEIGHTS_FILE))
+    return directory
+
+
+def load_backbone_dir(directory: str | Path) -> SimLingoBackbone:
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"backbone directory not found: {directory}")
+    for name in (CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE):
+        if not (directory / name).is_file():
+            raise FileNotFoundError(f"{directory / name}: missing (a backbone directory holds {CONFIG_FILE}, "
+                                    f"{WEIGHTS_FILE} and {TOKENIZER_FILE})")
+    try:
+        cfg = BackboneConfig.from_dict(json.loads((directory / CONFIG_FILE).read_text()))
+    except (json.JSONDecodeError, ValueError) as exc:
+        raise ValueError(f"{directory / CONFIG_FILE}: {exc}") from exc
+    # Built on the CPU, not the meta device: RoPE's inverse frequencies are buffers outside the state dict.
+    model = SimLingoBackbone(cfg, load_tokenizer(directory / TOKENIZER_FILE))
+    try:
+        missing, unexpected = load_model(model, str(directory / WEIGHTS_FILE), strict=False)
+    except Exception as exc:  # safetensors raises several types for a bad file
+        raise ValueError(f"{directory / WEIGHTS_FILE}: cannot load weights ({exc})") from exc
+    if missing or unexpected:
+        raise ValueError(f"{directory / WEIGHTS_FILE}: weights do not match {CONFIG_FILE} "
+                         f"(missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})")
+    model.vlm.tie_weights()
+    return model.eval().requires_grad_(False)
+
+
+def load_backbone(spec: str | Path, *, seed: int = 0) -> SimLingoBackbone:
+    """A preset name ("tiny", "simlingo-1b") or a directory written by `save_backbone`."""
+    path = Path(spec)
+    if path.is_dir():
+        return load_backbone_dir(path)
+    if str(spec) in ("tiny", "simlingo-1b"):
+        return build_backbone(preset(str(spec), seed=seed))
+    raise ValueError(f"backbone: {spec!r} is neither a preset (tiny, simlingo-1b) nor a directory")

@@ -1,0 +1,49 @@
+"""The decoder passes over prompt embeddings: the fused one-pass prefill, and the reference's separate passes.
+
+Fused: ONE forward over [prompt ; 30 action queries] with a KV cache. Attention is causal, so the output at
+the last prompt position (the gate's input) does not see the queries, and the query outputs are exactly what a
+cached prompt-then-queries pass would give: the direct action costs no extra pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from transformers import DynamicCache
+
+
+@dataclass
+class Prefill:
+    """What one prefill leaves behind for the decoders."""
+
+    hidden: torch.Tensor  # (d,) final (post-norm) hidden state at the last prompt token
+    query_hidden: torch.Tensor | None  # (30, d) outputs at the action queries (fused only)
+    cache: DynamicCache | None  # KV cache over [prompt ; queries] (fused only)
+    prompt_embeds: torch.Tensor  # (T, d)
+
+
+def forward(model, embeds: torch.Tensor, cache: DynamicCache | None = None) -> torch.Tensor:
+    """Run the Qwen2 decoder over embeds (n, d) → final hidden states (n, d); extends `cache` when given."""
+    out = model.language_model(inputs_embeds=embeds[None], cache=cache, use_cache=cache is not None)
+    return out.last_hidden_state[0]
+
+
+def fused_prefill(model, prompt_embeds: torch.Tensor) -> Prefill:
+    n_prompt = prompt_embeds.shape[0]
+    cache = DynamicCache(config=model.language_model.config)
+    x = torch.cat([prompt_embeds, model.action_queries.to(prompt_embeds.dtype)])  # (T + 30, d)
+    h = forward(model, x, cache)  # (T + 30, d)
+    return Prefill(hidden=h[n_prompt - 1], query_hidden=h[n_prompt:], cache=cache, prompt_embeds=prompt_embeds)
+
+
+def reference_prefill(model, prompt_embeds: torch.Tensor) -> Prefill:
+    """The reference: a prompt-only pass, no cache kept; the action needs a pass of its own."""
+    h = forward(model, prompt_embeds)  # (T, d)
+    return Prefill(hidden=h[-1], query_hidden=None, cache=None, prompt_embeds=prompt_embeds)
+
+
+def queries_after(model, embeds: torch.Tensor, cache: DynamicCache | None) -> torch.Tensor:
+    """Outputs (30, d) at the action queries appended after `embeds` (the not-yet-cached tail, or all)."""
+    x = torch.cat([embeds, model.action_queries.to(embeds.dtype)])
+    return forward(model, x, cache)[-model.cfg.num_queries :]

@@ -1,0 +1,85 @@
+"""Camera frame → pixel tiles, as SimLingo does it: crop the bottom, tile into 448² squares, ImageNet-normalise.
+
+For the 1024×512 front camera: cut int(512·4.8/16) = 153 rows (359 kept), resize to 896×448, two tiles.
+Other aspect ratios pick the grid the way InternVL's dynamic tiling does (closest aspect ratio).
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+MAX_IMAGE_SIDE = 8192  # pixels: refuse decompression bombs before decoding
+
+
+@dataclass(frozen=True)
+class Tiles:
+    pixels: np.ndarray  # (n_tiles, 3, S, S) float32, normalised
+    grid: tuple[int, int]  # (cols, rows)
+    cropped_size: tuple[int, int]  # (H, W) after the bottom crop
+
+
+def decode_image(image: np.ndarray | bytes | bytearray | memoryview) -> np.ndarray:
+    """RGB uint8 (H, W, 3) from an array or JPEG/PNG bytes; ValueError('image: …') otherwise."""
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        try:
+            with Image.open(io.BytesIO(bytes(image))) as img:
+                if max(img.size) > MAX_IMAGE_SIDE:
+                    raise ValueError(f"image: {img.size[0]}×{img.size[1]} is larger than {MAX_IMAGE_SIDE} px")
+                if img.format not in ("JPEG", "PNG"):
+                    raise ValueError(f"image: encoded as {img.format}, expected JPEG or PNG")
+                array = np.asarray(img.convert("RGB"))
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as exc:
+            raise ValueError(f"image: bytes do not decode as JPEG or PNG ({exc})") from exc
+        return array
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image: expected a uint8 array or JPEG/PNG bytes, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image: dtype must be uint8, got {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image: shape must be (H, W, 3), got {tuple(image.shape)}")
+    if min(image.shape[:2]) < 2 or max(image.shape[:2]) > MAX_IMAGE_SIDE:
+        raise ValueError(f"image: size {image.shape[1]}×{image.shape[0]} is outside 2…{MAX_IMAGE_SIDE} px")
+    return image
+
+
+def choose_grid(width: int, height: int, max_tiles: int, tile: int) -> tuple[int, int]:
+    """(cols, rows) with cols·rows ≤ max_tiles whose aspect ratio is closest to the image's (InternVL's rule)."""
+    aspect = width / height
+    grids = sorted(
+        {(c, r) for n in range(1, max_tiles + 1) for c in range(1, n + 1) for r in range(1, n + 1) if c * r <= max_tiles},
+        key=lambda g: g[0] * g[1],
+    )
+    best, best_diff = (1, 1), float("inf")
+    for cols, rows in grids:
+        diff = abs(aspect - cols / rows)
+        if diff < best_diff:
+            best, best_diff = (cols, rows), diff
+        elif diff == best_diff and width * height > 0.5 * tile * tile * cols * rows:
+            best = (cols, rows)  # same ratio: more tiles when the image has the pixels for them
+    return best
+
+
+def preprocess(
+    image: np.ndarray | bytes,
+    *,
+    tile: int = 448,
+    max_tiles: int = 2,
+    crop_bottom_fraction: float = 4.8 / 16,
+) -> Tiles:
+    rgb = decode_image(image)
+    height, width = rgb.shape[:2]
+    keep = height - int(height * crop_bottom_fraction)
+    cropped = rgb[:keep]  # (keep, W, 3)
+    cols, rows = choose_grid(width, keep, max_tiles, tile)
+    resized = Image.fromarray(cropped).resize((cols * tile, rows * tile), Image.Resampling.BICUBIC)
+    x = np.asarray(resized, dtype=np.float32) * (1.0 / 255.0)  # (rows·S, cols·S, 3)
+    x = (x - IMAGENET_MEAN) / IMAGENET_STD
+    # (rows, S, cols, S, 3) → (rows, cols, 3, S, S): tiles in reading order, left to right then top to bottom
+    x = x.reshape(rows, tile, cols, tile, 3).transpose(0, 2, 4, 1, 3).reshape(rows * cols, 3, tile, tile)
+    return Tiles(pixels=np.ascontiguousarray(x), grid=(cols, rows), cropped_size=(keep, width))
