@@ -1,0 +1,239 @@
+"""CARLA leaderboard agent adapter: SimLingo's sensor set → the service → the PID controller → VehicleControl.
+
+The logic lives in `CarlaDriver`, which needs neither CARLA nor the leaderboard and is tested on fabricated sensor
+dicts in the leaderboard's format `{sensor_id: (frame, data)}`. The `AutonomousAgent` subclass at the bottom is
+defined only when `leaderboard` and `carla` import, so this module loads anywhere.
+
+Frames. CARLA's world frame is left-handed (x east, y south, z up; yaw in degrees from +x towards +y, i.e.
+clockwise seen from above). GNSS (lat, lon in degrees) maps to it by CARLA's Mercator projection around the
+map's geo-reference (0°, 0° on the standard towns). The IMU compass is radians clockwise from north (−y), so
+yaw = compass − π/2. The service's ego frame is x forward, y left, metres.
+
+Run it (leaderboard / Bench2Drive): `TEAM_AGENT=clients/carla_agent.py`, `TEAM_CONFIG` a JSON file with
+{"url": ..., "protocol": "ws"|"http", "mode": "gate"|"language"|"direct"} (or empty: `BLUEVLA_URL`,
+`BLUEVLA_PROTOCOL`, `BLUEVLA_MODE` environment variables, defaults below). See the README ("Client library / CARLA").
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from clients.controller import Control, PIDController
+
+EARTH_RADIUS_M = 6378137.0  # CARLA's geo-projection radius (WGS84 equatorial)
+
+# SimLingo's sensor set (ids are ours; the leaderboard keys input_data by them).
+CAMERA_ID, IMU_ID, GNSS_ID, SPEED_ID = "rgb_front", "imu", "gps", "speed"
+SENSOR_HZ = 20.0
+
+
+def simlingo_sensors() -> list[dict[str, Any]]:
+    """The leaderboard sensor spec: front RGB 1024×512 FOV 110° at x −1.5 m, z 2.0 m; IMU; GNSS; speedometer."""
+    tick = 1.0 / SENSOR_HZ
+    zero = {"x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+    return [
+        {"type": "sensor.camera.rgb", "id": CAMERA_ID, **zero, "x": -1.5, "z": 2.0, "width": 1024, "height": 512, "fov": 110},
+        {"type": "sensor.other.imu", "id": IMU_ID, **zero, "sensor_tick": tick},
+        {"type": "sensor.other.gnss", "id": GNSS_ID, **zero, "sensor_tick": tick},
+        {"type": "sensor.speedometer", "id": SPEED_ID, "reading_frequency": SENSOR_HZ},
+    ]
+
+
+def gnss_to_world(lat: float, lon: float, lat_ref: float = 0.0, lon_ref: float = 0.0) -> np.ndarray:
+    """(2,) CARLA world x, y in metres from GNSS degrees (inverse of CARLA's `location_to_gps`)."""
+    scale = math.cos(math.radians(lat_ref))
+    mx_ref = scale * math.radians(lon_ref) * EARTH_RADIUS_M
+    my_ref = scale * EARTH_RADIUS_M * math.log(math.tan((90.0 + lat_ref) * math.pi / 360.0))
+    mx = scale * math.radians(lon) * EARTH_RADIUS_M
+    my = scale * EARTH_RADIUS_M * math.log(math.tan((90.0 + lat) * math.pi / 360.0))
+    return np.array([mx - mx_ref, -(my - my_ref)])
+
+
+def compass_to_yaw(compass: float) -> float:
+    """CARLA yaw in radians (from +x towards +y) from the IMU compass (radians clockwise from north)."""
+    if not math.isfinite(compass):  # the IMU reports NaN on some ticks
+        compass = 0.0
+    return math.atan2(math.sin(compass - math.pi / 2), math.cos(compass - math.pi / 2))
+
+
+def world_to_ego(points: np.ndarray, ego_xy: np.ndarray, yaw: float) -> np.ndarray:
+    """(N, 2) CARLA world points → ego frame (x forward, y left), metres."""
+    d = np.atleast_2d(points) - ego_xy  # (N, 2)
+    forward = np.array([math.cos(yaw), math.sin(yaw)])
+    right = np.array([-math.sin(yaw), math.cos(yaw)])  # +90° in CARLA's left-handed frame points right
+    return np.stack([d @ forward, -(d @ right)], axis=1)
+
+
+class RoutePlanner:
+    """The route as CARLA world points; pops those already reached and gives the next two as target points."""
+
+    def __init__(self, route_world: np.ndarray, reached_m: float = 7.5) -> None:
+        route = np.asarray(route_world, dtype=np.float64)
+        if route.ndim != 2 or route.shape[1] != 2 or len(route) == 0:
+            raise ValueError(f"route: expected (N>=1, 2) world points, got shape {route.shape}")
+        self._route = list(route)
+        self.reached_m = reached_m  # a route point within this distance counts as reached
+
+    def target_points(self, ego_xy: np.ndarray, yaw: float) -> np.ndarray:
+        """(2, 2) ego frame: the next and the following route point (the last one twice at the route's end)."""
+        while len(self._route) > 1:
+            here = np.linalg.norm(self._route[0] - ego_xy)
+            passed = np.linalg.norm(self._route[1] - ego_xy) < here and world_to_ego(self._route[0], ego_xy, yaw)[0, 0] < 0
+            if here >= self.reached_m and not passed:
+                break
+            self._route.pop(0)
+        following = self._route[1] if len(self._route) > 1 else self._route[0]
+        return world_to_ego(np.stack([self._route[0], following]), ego_xy, yaw).astype(np.float32)
+
+    @property
+    def remaining(self) -> int:
+        return len(self._route)
+
+
+class PolicyClient(Protocol):
+    def infer(self, obs: dict) -> dict: ...
+
+    def reset(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Step:
+    """One tick's outcome (for logging): the command applied and what the service said."""
+
+    control: Control
+    target_points: np.ndarray  # (2, 2) ego frame, metres
+    speed: float  # m/s
+    language: bool | None  # None when no reply came (timeout/error → brake)
+    text: str
+    error: str | None
+
+
+class CarlaDriver:
+    """Sensor dict → observation → service reply → controller. One instance drives one route."""
+
+    def __init__(self, policy: PolicyClient, *, mode: str = "gate", route_id: str = "carla", controller: PIDController | None = None):
+        self.policy = policy
+        self.mode = mode
+        self.route_id = route_id
+        self.controller = controller or PIDController()
+        self.planner: RoutePlanner | None = None
+        self._frame = 0
+        self._last_speed = 0.0
+
+    def set_route_gps(self, route_gps: list[tuple[float, float]]) -> None:
+        """The route as GNSS (lat, lon) degrees: the leaderboard's `_global_plan` after its down-sampling."""
+        self.planner = RoutePlanner(np.array([gnss_to_world(lat, lon) for lat, lon in route_gps]))
+
+    def observation(self, input_data: dict[str, tuple[int, Any]]) -> tuple[dict, float]:
+        """The service observation for this tick and the ego speed (m/s)."""
+        if self.planner is None:
+            raise RuntimeError("set_route_gps() must be called before the first step")
+        for sensor in (CAMERA_ID, IMU_ID, GNSS_ID, SPEED_ID):
+            if sensor not in input_data:
+                raise ValueError(f"input_data: missing sensor {sensor!r}")
+        bgra = np.asarray(input_data[CAMERA_ID][1])
+        if bgra.ndim != 3 or bgra.shape[2] != 4:
+            raise ValueError(f"input_data[{CAMERA_ID!r}]: expected a BGRA (H, W, 4) array, got {bgra.shape}")
+        rgb = np.ascontiguousarray(bgra[:, :, 2::-1], dtype=np.uint8)  # BGRA → RGB
+        imu = np.asarray(input_data[IMU_ID][1], dtype=np.float64)  # accel xyz, gyro xyz, compass
+        lat, lon = (float(v) for v in np.asarray(input_data[GNSS_ID][1])[:2])
+        speed = max(0.0, float(input_data[SPEED_ID][1]["speed"]))
+        ego_xy, yaw = gnss_to_world(lat, lon), compass_to_yaw(float(imu[-1]))
+        targets = self.planner.target_points(ego_xy, yaw)
+        obs = {
+            "image": rgb,
+            "speed": speed,
+            "target_points": targets,
+            "mode": self.mode,
+            "route_id": self.route_id,
+            "frame": self._frame,
+            "ego": {"x": float(ego_xy[0]), "y": float(ego_xy[1]), "yaw": yaw, "speed": speed, "acceleration": float(imu[0])},
+        }
+        return obs, speed
+
+    def step(self, input_data: dict[str, tuple[int, Any]]) -> Step:
+        obs, speed = self.observation(input_data)
+        self._frame += 1
+        try:
+            reply = self.policy.infer(obs)
+        except Exception as exc:  # noqa: BLE001 - any failure of the service means: stop the car this tick
+            brake = Control(steer=0.0, throttle=0.0, brake=True, desired_speed=0.0, lookahead_index=0, heading_error_deg=0.0)
+            return Step(brake, obs["target_points"], speed, None, "", f"{type(exc).__name__}: {exc}")
+        control = self.controller.control(np.asarray(reply["route"]), np.asarray(reply["speed_wps"]), speed)
+        return Step(control, obs["target_points"], speed, bool(reply.get("language")), reply.get("text") or "", None)
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self.policy.reset()
+        self._frame = 0
+
+
+def load_agent_config(path: str | None) -> dict[str, str]:
+    """{"url", "protocol", "mode"}: a JSON file if given, else BLUEVLA_URL / BLUEVLA_PROTOCOL / BLUEVLA_MODE."""
+    config = {
+        "url": os.environ.get("BLUEVLA_URL", "http://127.0.0.1:8000"),
+        "protocol": os.environ.get("BLUEVLA_PROTOCOL", "ws"),
+        "mode": os.environ.get("BLUEVLA_MODE", "gate"),
+    }
+    if path and Path(path).is_file():
+        try:
+            config.update({k: str(v) for k, v in json.loads(Path(path).read_text()).items()})
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: agent config is not JSON ({exc})") from exc
+    if config["protocol"] not in ("ws", "http"):
+        raise ValueError(f"protocol: expected ws or http, got {config['protocol']!r}")
+    return config
+
+
+def connect_policy(config: dict[str, str]) -> PolicyClient:
+    """Open the configured client after the service reports ready."""
+    if config["protocol"] == "ws":
+        from clients.ws_client import WebsocketPolicy
+
+        return WebsocketPolicy(config["url"])
+    from clients.http_client import HttpPolicy
+
+    return HttpPolicy(config["url"])
+
+
+try:  # the leaderboard subclass exists only where CARLA and the leaderboard are installed
+    import carla
+    from leaderboard.autoagents.autonomous_agent import AutonomousAgent, Track
+except ImportError:  # pragma: no cover - the normal case outside a CARLA install
+    AutonomousAgent = None
+
+if AutonomousAgent is not None:  # pragma: no cover - needs CARLA
+
+    def get_entry_point() -> str:
+        return "BlueVLAAgent"
+
+    class BlueVLAAgent(AutonomousAgent):
+        """Leaderboard SENSORS-track agent that drives through a bluevla service."""
+
+        def setup(self, path_to_conf_file):
+            self.track = Track.SENSORS
+            config = load_agent_config(path_to_conf_file)
+            self._driver = CarlaDriver(connect_policy(config), mode=config["mode"])
+            self._route_set = False
+
+        def sensors(self):
+            return simlingo_sensors()
+
+        def run_step(self, input_data, timestamp):
+            if not self._route_set:  # _global_plan: [(gps dict, RoadOption)], set by the leaderboard before the run
+                self._driver.set_route_gps([(gps["lat"], gps["lon"]) for gps, _ in self._global_plan])
+                self._route_set = True
+            c = self._driver.step(input_data).control
+            return carla.VehicleControl(steer=c.steer, throttle=c.throttle, brake=float(c.brake))
+
+        def destroy(self, *args, **kwargs):
+            close = getattr(self._driver.policy, "close", None)
+            if close is not None:
+                close()
