@@ -73,7 +73,7 @@ class Policy:
         self.cfg = model.cfg
         self.max_new_tokens = max_new_tokens or model.cfg.max_new_tokens
         self.num_image_tokens = model.cfg.tokens_per_tile * model.cfg.tile_grid[0] * model.cfg.tile_grid[1]
-        self.prompts = PromptBuilder(model.tokenizer, self.num_image_tokens)
+        self.prompts = PromptBuilder(model.tokenizer)
 
     @property
     def hidden_size(self) -> int:
@@ -109,14 +109,12 @@ class Policy:
         tiles = preprocess(image, tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
                            crop_bottom_fraction=cfg.crop_bottom_fraction)
         pixels = torch.from_numpy(tiles.pixels)
-        ids = self.prompts.ids(speed)
+        ids = self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile)  # 512 for the 1024×512 camera
         clock.lap("preprocess")
         _check(cancelled)
 
         model = self.model
         image_tokens = model.image_features(pixels)  # (n_tiles · 256, d)
-        if image_tokens.shape[0] != self.num_image_tokens:
-            raise ValueError(f"image: gave {tiles.grid} tiles, the prompt expects {self.num_image_tokens} tokens")
         embeds = prompt_embeddings(model, ids, image_tokens, torch.from_numpy(tp))
         clock.lap("vision")
         _check(cancelled)
@@ -183,7 +181,7 @@ class Policy:
             "language": {"num_layers": cfg.language.num_layers, "vocab_size": cfg.language.vocab_size,
                          "intermediate_size": cfg.language.intermediate_size},
             "parameters": n_params,
-            "num_image_tokens": self.num_image_tokens,
+            "num_image_tokens": self.num_image_tokens,  # for the 1024×512 camera
             "image_size": list(CAMERA_SIZE),
             "max_new_tokens": self.max_new_tokens,
             "gate": self.gate.info(),

@@ -22,21 +22,21 @@ def prompt_text(speed: float, num_image_tokens: int) -> str:
 
 
 class PromptBuilder:
-    """Token ids of the prompt for a given speed; the image prefix is tokenised once."""
+    """Token ids of the prompt for a speed and an image-token count; the image prefix is tokenised once per count."""
 
-    def __init__(self, tokenizer: Tokenizer, num_image_tokens: int):
+    def __init__(self, tokenizer: Tokenizer):
         self.tokenizer = tokenizer
-        self.num_image_tokens = num_image_tokens
-        head = f"{IM_START}user\n{IMG_START}{IMG_CONTEXT * num_image_tokens}{IMG_END}\n"
-        self._head_ids = tokenizer.encode(head, add_special_tokens=False).ids
-        self.image_token_id = tokenizer.token_to_id(IMG_CONTEXT)
-        self.target_token_id = tokenizer.token_to_id(TARGET_POINT)
+        self._heads: dict[int, list[int]] = {}
 
-    def ids(self, speed: float) -> torch.Tensor:
-        """(T,) int64 prompt ids; T = len(head) + a speed-dependent tail (~60 tokens)."""
-        tail = prompt_text(speed, self.num_image_tokens).split(f"{IMG_END}\n", 1)[1]
+    def ids(self, speed: float, num_image_tokens: int) -> torch.Tensor:
+        """(T,) int64 prompt ids; T = num_image_tokens + ~70 text tokens."""
+        head = self._heads.get(num_image_tokens)
+        if head is None:
+            text = f"{IM_START}user\n{IMG_START}{IMG_CONTEXT * num_image_tokens}{IMG_END}\n"
+            head = self._heads[num_image_tokens] = self.tokenizer.encode(text, add_special_tokens=False).ids
+        tail = prompt_text(speed, 0).split(f"{IMG_END}\n", 1)[1]
         tail_ids = self.tokenizer.encode(tail, add_special_tokens=False).ids
-        return torch.tensor(self._head_ids + tail_ids, dtype=torch.long)
+        return torch.tensor(head + tail_ids, dtype=torch.long)
 
 
 def prompt_embeddings(
