@@ -204,6 +204,27 @@ def read_features(directory: str | os.PathLike) -> FeatureTable:
     return FeatureTable(hidden=hidden, columns={k: np.concatenate(v) for k, v in columns.items()})
 
 
+def load_hidden_states(path: str | os.PathLike) -> np.ndarray:
+    """(N, d) float32 hidden states from a features directory, an .npy array or an .npz with `hidden`."""
+    path = Path(path)
+    if path.is_dir():
+        return read_features(path).hidden
+    if not path.is_file():
+        raise FileNotFoundError(f"hidden states not found: {path}")
+    if path.suffix == ".npy":
+        hidden = np.load(path, allow_pickle=False)
+    elif path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as data:
+            if "hidden" not in data:
+                raise ValueError(f"{path}: no 'hidden' array (has {sorted(data.files)})")
+            hidden = data["hidden"]
+    else:
+        raise ValueError(f"{path}: expected a features directory, .npy or .npz")
+    if hidden.ndim != 2:
+        raise ValueError(f"{path}: hidden states must be (N, d), got shape {hidden.shape}")
+    return np.ascontiguousarray(hidden, dtype=np.float32)
+
+
 def _numpy_dtype(kind: pa.DataType) -> Any:
     if pa.types.is_string(kind):
         return str
@@ -214,4 +235,4 @@ def _numpy_dtype(kind: pa.DataType) -> Any:
     return np.float64
 
 
-__all__ = ["FeatureRecorder", "FeatureTable", "META_COLUMNS", "read_features"]
+__all__ = ["FeatureRecorder", "FeatureTable", "META_COLUMNS", "load_hidden_states", "read_features"]
