@@ -11,6 +11,7 @@ because the connection was already gone is sent again on the new one (it never r
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 from typing import Any
 
@@ -39,6 +40,9 @@ from clients.protocol import ProtocolError, unpackb
 # No proxy (all traffic stays on the URL given), no compression (frames are already dense), no size cap
 # (a 1024×512 RGB frame is 1.5 MB), no keep-alive pings (the reply timeout is the liveness check).
 _CONNECT_OPTIONS: dict[str, Any] = {"compression": None, "max_size": None, "proxy": None, "ping_interval": None}
+# websockets >= 16 wants `legacy=True` to return the connection itself from a plain (non-`with`) sync connect.
+_SYNC_OPTIONS = {**_CONNECT_OPTIONS, **(
+    {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {})}
 
 
 def _decode_message(message: bytes | str, sent_frame: int | None) -> dict:
@@ -67,8 +71,9 @@ def _decode_metadata(message: bytes | str) -> dict:
 class WebsocketPolicy(PolicyClient):
     """Blocking WebSocket policy client (one connection, one frame in flight)."""
 
-    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0):
-        self.uri, self.base_url = ws_endpoint(url), http_base(url)
+    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0, ready_url: str | None = None):
+        """`ready_url`: where /readyz lives when not on the WebSocket's host:port (default: the same)."""
+        self.uri, self.base_url = ws_endpoint(url), http_base(ready_url or url)
         self.timeout_s, self.ready_timeout_s = timeout_s, ready_timeout_s
         self._ws: websockets.sync.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
@@ -78,7 +83,7 @@ class WebsocketPolicy(PolicyClient):
     def _connect(self) -> None:
         wait_for_ready(self.base_url, self.ready_timeout_s)
         try:
-            ws = websockets.sync.client.connect(self.uri, open_timeout=self.timeout_s, **_CONNECT_OPTIONS)
+            ws = websockets.sync.client.connect(self.uri, open_timeout=self.timeout_s, **_SYNC_OPTIONS)
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ServerUnavailable(f"cannot open {self.uri}: {exc}") from exc
         try:
@@ -125,8 +130,8 @@ class WebsocketPolicy(PolicyClient):
 class AsyncWebsocketPolicy:
     """asyncio WebSocket policy client; open with `await AsyncWebsocketPolicy.open(url)`."""
 
-    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0):
-        self.uri, self.base_url = ws_endpoint(url), http_base(url)
+    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0, ready_url: str | None = None):
+        self.uri, self.base_url = ws_endpoint(url), http_base(ready_url or url)
         self.timeout_s, self.ready_timeout_s = timeout_s, ready_timeout_s
         self._ws: websockets.asyncio.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
