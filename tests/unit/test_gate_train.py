@@ -114,3 +114,33 @@ def test_train_cli_writes_checked_gate_and_report(tmp_path):
     )
     np.savez(tmp_path / "bad.npz", hidden=data.hidden)
     assert main(["gate", "train", "--features", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "x.onnx")]) == 2
+
+
+def test_train_cli_from_outcome_manifest(tmp_path):
+    """Recorded features + closed-loop outcomes → labels (models.labels) → gate: the labelled routes separate."""
+    pytest.importorskip("models.labels")
+    from outcome_builders import record, write_manifest, write_results
+
+    rng = np.random.default_rng(0)
+    direction = rng.choice([-1.0, 1.0], D)
+    helpful = {r for r in range(12) if r % 2 == 0}  # language succeeds, direct collides; others: both succeed
+    runs = []
+    for mode in ("language", "direct"):
+        for seed in (0, 1):
+            records, folder = [], tmp_path / f"features_{mode}_{seed}"
+            with FeatureRecorder(folder) as recorder:
+                for r in range(12):
+                    records.append(record(f"RouteScenario_{r}_rep0", success=mode == "language" or r not in helpful))
+                    for frame in range(15):  # hidden states carry the route's kind, as a backbone's would
+                        h = rng.standard_normal(D) + (0.08 if r in helpful else -0.08) * direction
+                        recorder.write(h.astype(np.float32), {
+                            "route_id": f"RouteScenario_{r}_rep0", "seed": seed, "frame": frame, "mode": mode,
+                            "x": 0.7 * frame, "y": -2.5, "yaw": 0.0, "speed": 5.0, "acceleration": 0.0})
+            write_results(tmp_path / f"{mode}_{seed}.json", records)
+            runs.append({"mode": mode, "seed": seed, "results": f"{mode}_{seed}.json", "features": folder.name})
+    manifest = write_manifest(tmp_path / "manifest.json", runs)
+    report_path = tmp_path / "report.json"
+    assert main(["gate", "train", "--manifest", str(manifest), "--out", str(tmp_path / "g.onnx"), "--epochs", "15",
+                 "--batch-size", "128", "--val-fraction", "0.34", "--json", str(report_path), "--no-progress"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["val"]["positives"] > 0 and report["val"]["auc"] > 0.9
