@@ -6,11 +6,12 @@ score p in [0, 1] and the frame takes the language branch iff p >= `gate.thresho
 
 - `always` / `never`: p = 1 / p = 0 (threshold 0.5): language on every frame / on none.
 - `random`: p ~ Uniform[0, 1) from a seeded generator with threshold 1 − rate, so a frame takes language with
-  probability `rate` (default 0.214, BLUE's activation ratio on Bench2Drive).
+  probability `rate` (default 0.214, BLUE's activation ratio on Bench2Drive); `serve --threshold t` means rate 1 − t.
 - `speed`, `acceleration`, `steering`: a kinematic feature f of the frame (ego speed in m/s, |acceleration|
   in m/s², |steer| in [0, 1]) against `feature_threshold` in the feature's own units. p = sigmoid((f − f₀)/scale)
   with threshold 0.5, so p ≥ 0.5 exactly when f ≥ f₀ (or f ≤ f₀ with `below=True`) and p stays a probability
   for the gate-probability histogram. Missing ego fields count as 0 (the EgoState defaults).
+  `serve --gate-kind speed --threshold 6.5` means language when the ego speed is at least 6.5 m/s.
   `bluevla gate calibrate --score speed` finds f₀ for a target activation ratio from recorded features.
 """
 
@@ -142,9 +143,9 @@ def _info(gate: Any, extra: dict[str, Any]) -> dict[str, Any]:
 
 
 def make_baseline_gate(kind: str, **params: Any) -> Any:
-    """A baseline gate by kind. Params: random: rate, seed; speed/acceleration/steering: feature_threshold,
-    scale, below; `threshold` is accepted as an alias of `feature_threshold` (kinematic) and ignored otherwise
-    only when None. Unknown params are refused."""
+    """A baseline gate by kind. Params: random: rate (or threshold t, meaning rate 1 − t), seed;
+    speed/acceleration/steering: feature_threshold (alias threshold, in the feature's units), scale, below;
+    always/never: none. None values count as not given; unknown params are refused."""
     if kind not in BASELINE_KINDS:
         raise ValueError(f"--gate-kind: unknown baseline {kind!r}; known: mlp, {', '.join(BASELINE_KINDS)}")
     params = {k: v for k, v in params.items() if v is not None}
@@ -154,6 +155,10 @@ def make_baseline_gate(kind: str, **params: Any) -> Any:
     if kind == "random":
         if "p" in params:
             params["rate"] = params.pop("p")
+        if "threshold" in params:  # the serving rule p >= t with p ~ U[0, 1): language at rate 1 − t
+            if "rate" in params:
+                raise ValueError("random gate: give rate or threshold, not both")
+            params["rate"] = 1.0 - float(params.pop("threshold"))
         _refuse_unknown(kind, params, {"rate", "seed"})
         return RandomGate(rate=float(params.get("rate", DEFAULT_RANDOM_RATE)), seed=int(params.get("seed", 0)))
     if "threshold" in params:

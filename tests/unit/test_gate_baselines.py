@@ -42,6 +42,7 @@ def test_random_rate_and_seed():
     assert [decide(other, ctx) for _ in range(50)] != list(decisions[:50])
     assert not any(decide(make_baseline_gate("random", rate=0.0), ctx) for _ in range(200))
     assert all(decide(make_baseline_gate("random", rate=1.0), ctx) for _ in range(200))
+    assert make_baseline_gate("random", threshold=0.75).rate == pytest.approx(0.25)  # serve --threshold
 
 
 @pytest.mark.parametrize(
