@@ -6,10 +6,13 @@ so every `.onnx` on disk has passed the same parity check and carries the same m
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +57,7 @@ def metadata_path(onnx_path: str | Path) -> Path:
 
 def _onnx_bytes(module: GateMLP) -> bytes:
     example = torch.zeros(2, module.input_dim)
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _quiet_exporter():
         out = Path(tmp) / "gate.onnx"
         torch.onnx.export(
             module,
@@ -68,6 +71,21 @@ def _onnx_bytes(module: GateMLP) -> bytes:
             verbose=False,
         )
         return out.read_bytes()
+
+
+@contextlib.contextmanager
+def _quiet_exporter():
+    """The dynamo exporter logs optional-op registrations (torchvision is absent by design) and deprecations."""
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            yield
+    finally:
+        logger.setLevel(level)
 
 
 def check_parity(module: GateMLP, onnx_bytes: bytes, inputs: np.ndarray, threshold: float) -> float:
