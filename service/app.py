@@ -1,0 +1,107 @@
+"""The app factory. The lifespan starts the inference worker, which loads the policy and runs a warm-up frame
+on its own thread, so the server answers /healthz (200) and /readyz (503) while the model loads."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from clients.protocol import MODES, PROTOCOL_VERSION, error_to_wire
+from service.metrics import ServiceMetrics
+from service.settings import Settings
+from service.worker import InferenceWorker
+
+log = logging.getLogger("bluevla.app")
+
+
+class ServiceState:
+    """What the routes share: settings, metrics, the worker (set by the lifespan)."""
+
+    def __init__(self, settings: Settings, metrics: ServiceMetrics):
+        self.settings = settings
+        self.metrics = metrics
+        self.worker: InferenceWorker | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.worker is not None and self.worker.ready.is_set()
+
+    def metadata(self) -> dict[str, Any]:
+        """openpi's on-connect metadata dict; also the core of /v1/info. Only valid once ready."""
+        info = self.worker.info
+        gate = info.get("gate", {})
+        return {
+            "server": "bluevla",
+            "protocol_version": PROTOCOL_VERSION,
+            "version": info.get("version", ""),
+            "backbone": info.get("backbone"),
+            "image_size": list(info.get("image_size", [])),  # [H, W] camera frame the backbone expects
+            "hidden_size": info.get("hidden_size"),
+            "num_image_tokens": info.get("num_image_tokens"),
+            "gate_kind": gate.get("kind"),
+            "gate_sha256": gate.get("sha256"),
+            "gate_untrained": gate.get("untrained"),
+            "threshold": float(info.get("threshold", gate.get("threshold", 0.0))),
+            "modes": list(MODES),
+            "max_body_bytes": self.settings.max_body_bytes,
+        }
+
+
+def _policy_loader(settings: Settings) -> Callable[[], Any]:
+    def load() -> Any:
+        from models import load_policy  # heavy (torch): only in the worker thread
+
+        return load_policy(backbone=settings.backbone, gate=settings.gate, threshold=settings.threshold,
+                           gate_kind=settings.gate_kind, seed=settings.seed)
+
+    return load
+
+
+def create_app(
+    settings: Settings | None = None,
+    policy: Any = None,
+    *,
+    on_failure: Callable[[BaseException], None] | None = None,
+) -> FastAPI:
+    """A FastAPI app serving `policy` (or the one `settings` describes, loaded in the lifespan).
+    `on_failure` is called from the worker thread when loading or warm-up fails (the CLI stops the server)."""
+    settings = settings or Settings()
+    metrics = ServiceMetrics(fps_window_s=settings.fps_window_s, ratio_window_frames=settings.ratio_window_frames)
+    state = ServiceState(settings, metrics)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        recorder = None
+        if settings.record is not None:
+            from models.features import FeatureRecorder
+
+            recorder = FeatureRecorder(settings.record)
+        worker = InferenceWorker(metrics, settings.queue_size, recorder, record_all=settings.record_mode == "all")
+        state.worker = worker
+        worker.start((lambda: policy) if policy is not None else _policy_loader(settings), on_failure)
+        try:
+            yield
+        finally:
+            worker.stop()
+
+    app = FastAPI(title="bluevla", summary="Gated VLA driving decisions", lifespan=lifespan)
+    app.state.service = state
+
+    @app.exception_handler(Exception)
+    async def internal_error(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s", request.url.path)
+        metrics.error("internal")
+        return JSONResponse(error_to_wire("internal", f"internal error: {type(exc).__name__}", status=500),
+                            status_code=500)
+
+    from service import routes_act, routes_ops, routes_ws
+
+    app.include_router(routes_ops.router)
+    app.include_router(routes_act.router)
+    app.include_router(routes_ws.router)
+    return app

@@ -1,0 +1,136 @@
+"""POST /v1/act: one frame per request, JSON or msgpack, the reply in the request's format; ?stream=true answers
+with Server-Sent Events: `gate` (the decision) first, then `text` pieces as generated, then `action`."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+
+from clients.protocol import CONTENT_TYPE_MSGPACK, packb
+from service.frames import (
+    ClientGone,
+    body_is_msgpack,
+    build_reply,
+    check_size,
+    describe_error,
+    parse_body,
+    record_frame,
+    request_id,
+    wait_for_job,
+)
+from service.worker import Job
+
+router = APIRouter()
+log = logging.getLogger("bluevla.act")
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit():
+        check_size(int(declared), limit)  # refuse before reading a byte
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+        check_size(len(body), limit)
+    return bytes(body)
+
+
+async def _http_disconnect(request: Request) -> None:
+    """Returns when the client closes the connection (the body has been read already)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
+def _error_response(state: Any, exc: BaseException, rid: str) -> JSONResponse:
+    status, body, headers = describe_error(state, exc, rid)
+    return JSONResponse(body, status_code=status, headers={"X-Request-ID": rid, **headers})
+
+
+@router.post("/v1/act")
+async def act(request: Request, stream: bool = False) -> Response:
+    """One observation in, one decision out."""
+    received = time.monotonic()
+    state = request.app.state.service
+    rid = request_id(request.headers.get("x-request-id"))
+    try:
+        binary = body_is_msgpack(request.headers.get("content-type"))
+        body = await _read_body(request, state.settings.max_body_bytes)
+        obs = parse_body(body, binary=binary, record_enabled=state.settings.record is not None)
+        loop = asyncio.get_running_loop()
+        job = Job(obs, loop, request_id=rid, received=received, events=asyncio.Queue() if stream else None)
+        state.worker.submit(job)
+        if stream:
+            return await _stream(state, request, job)
+        decision = await wait_for_job(state, job, _http_disconnect(request))
+    except ClientGone:
+        return Response(status_code=499)  # nobody is listening; the status only shows in the access log
+    except Exception as exc:  # noqa: BLE001 - every failure becomes a counted JSON error
+        return _error_response(state, exc, rid)
+    record_frame(state, job, decision)
+    reply = build_reply(job, decision, binary=binary)
+    headers = {"X-Request-ID": rid}
+    if binary:
+        return Response(packb(reply), media_type=CONTENT_TYPE_MSGPACK, headers=headers)
+    return JSONResponse(reply, headers=headers)
+
+
+def _sse(event: str, data: dict[str, Any]) -> bytes:
+    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+
+
+async def _stream(state: Any, request: Request, job: Job) -> Response:
+    # Hold the response until the gate has spoken, so a frame that fails before it (an image that does not
+    # decode) still gets a plain 4xx JSON error instead of an event stream.
+    getter = asyncio.ensure_future(job.events.get())
+    gone = asyncio.ensure_future(_http_disconnect(request))
+    try:
+        done, _ = await asyncio.wait({getter, gone}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        gone.cancel()
+    if getter not in done:
+        getter.cancel()
+        job.cancel()
+        state.metrics.disconnect()
+        return Response(status_code=499)
+    first = getter.result()
+    if first[0] == "done":  # failed (or was cancelled) before the gate
+        try:
+            decision = job.future.result()
+        except Exception as exc:  # noqa: BLE001
+            return _error_response(state, exc, job.request_id)
+        return _error_response(state, RuntimeError(f"no gate event before the result {decision!r:.40}"),
+                               job.request_id)
+
+    async def events() -> AsyncIterator[bytes]:
+        finished = False
+        try:
+            _, prob, language = first
+            yield _sse("gate", {"gate_prob": prob, "language": language,
+                                "branch": "language" if language else "direct", "mode": job.obs.mode,
+                                "threshold": state.worker.info.get("threshold"), "request_id": job.request_id})
+            while (event := await job.events.get())[0] != "done":
+                if event[0] == "token":
+                    yield _sse("text", {"piece": event[1]})
+            finished = True
+            try:
+                decision = job.future.result()
+            except Exception as exc:  # noqa: BLE001 - failed after the gate: the error is the last event
+                _, body, _ = describe_error(state, exc, job.request_id)
+                yield _sse("error", body)
+                return
+            record_frame(state, job, decision)
+            yield _sse("action", build_reply(job, decision, binary=False))
+        finally:
+            if not finished:  # the client went away mid-stream: stop generating for it
+                job.cancel()
+                state.metrics.disconnect()
+
+    headers = {"X-Request-ID": job.request_id, "Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    return StreamingResponse(events(), media_type="text/event-stream", headers=headers)

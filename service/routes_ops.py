@@ -1,0 +1,56 @@
+"""Operations endpoints: liveness, readiness (503 until the policy is loaded and warmed up), Prometheus metrics,
+and what is being served."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+
+from clients.protocol import error_to_wire
+
+router = APIRouter()
+
+
+@router.get("/healthz")
+async def healthz() -> dict[str, str]:
+    """The process is up and its event loop answers."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz")
+async def readyz(request: Request) -> JSONResponse:
+    """200 once the policy is loaded and a warm-up frame has run through every branch."""
+    state = request.app.state.service
+    if state.ready:
+        return JSONResponse({"status": "ready"})
+    worker = state.worker
+    failure = worker.failure if worker is not None else None
+    body = {"status": "failed", "reason": f"{type(failure).__name__}: {failure}"} if failure else {
+        "status": "loading"}
+    return JSONResponse(body, status_code=503, headers={"Retry-After": str(state.settings.retry_after_s)})
+
+
+@router.get("/metrics")
+async def metrics(request: Request) -> Response:
+    """Prometheus text exposition of this app's registry."""
+    payload, content_type = request.app.state.service.metrics.render()
+    return Response(payload, media_type=content_type)
+
+
+@router.get("/v1/info")
+async def info(request: Request) -> JSONResponse:
+    """Backbone preset and sizes, gate kind, file sha256 and threshold, protocol version, service limits."""
+    state = request.app.state.service
+    if not state.ready:
+        return JSONResponse(error_to_wire("not_ready", "the policy is still loading or warming up", status=503),
+                            status_code=503, headers={"Retry-After": str(state.settings.retry_after_s)})
+    s = state.settings
+    body = {
+        **state.metadata(),
+        "policy": state.worker.info,
+        "service": {"queue_size": s.queue_size, "max_body_bytes": s.max_body_bytes,
+                    "fps_window_s": s.fps_window_s, "ratio_window_frames": s.ratio_window_frames,
+                    "record_dir": str(s.record) if s.record else None, "record_mode": s.record_mode,
+                    "frames_recorded": state.worker.frames_recorded},
+    }
+    return JSONResponse(body)

@@ -1,0 +1,84 @@
+"""/v1/ws: openpi's websocket policy-server protocol. On connect the server sends a msgpack metadata dict; then
+each binary msgpack observation gets one binary msgpack result, in order. A bad observation gets an in-band error
+and the session goes on: by default a text frame holding the JSON error body (openpi's client raises on text
+frames), or with `?errors=msgpack` a binary msgpack `{"error": {...}}`."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+import uuid
+from typing import Any
+
+from fastapi import APIRouter, WebSocket
+from starlette.websockets import WebSocketDisconnect
+
+from clients.protocol import ProtocolError, packb
+from service.frames import build_reply, check_size, describe_error, parse_body, record_frame
+from service.worker import Job
+
+router = APIRouter()
+log = logging.getLogger("bluevla.ws")
+_READY_POLL_S = 0.05
+
+
+async def _send_error(ws: WebSocket, state: Any, exc: BaseException, rid: str, as_msgpack: bool) -> None:
+    _, body, headers = describe_error(state, exc, rid)
+    if "Retry-After" in headers:
+        body["error"]["retry_after_s"] = int(headers["Retry-After"])
+    if as_msgpack:
+        await ws.send_bytes(packb(body))
+    else:
+        await ws.send_text(json.dumps(body))
+
+
+@router.websocket("/v1/ws")
+async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
+    state = ws.app.state.service
+    await ws.accept()
+    while not state.ready:  # a client may connect while the model loads: it waits for the metadata
+        if state.worker is None or state.worker.failure is not None:
+            await ws.close(code=1011, reason="the policy failed to load")
+            return
+        await asyncio.sleep(_READY_POLL_S)
+    await ws.send_bytes(packb(state.metadata()))
+    as_msgpack = errors == "msgpack"
+    loop = asyncio.get_running_loop()
+    pending: asyncio.Future | None = None  # a receive started while a frame ran (the client's next message)
+    try:
+        while True:
+            message = await (pending if pending is not None else ws.receive())
+            pending = None
+            if message["type"] == "websocket.disconnect":
+                return
+            received, rid = time.monotonic(), uuid.uuid4().hex
+            try:
+                data = message.get("bytes")
+                if data is None:
+                    raise ProtocolError("malformed_msgpack", "text frames are not observations; send msgpack as "
+                                                             "a binary frame", status=400)
+                check_size(len(data), state.settings.max_body_bytes)
+                obs = parse_body(data, binary=True, record_enabled=state.settings.record is not None)
+                job = Job(obs, loop, request_id=rid, received=received)
+                state.worker.submit(job)
+                pending = asyncio.ensure_future(ws.receive())  # notices a disconnect while the frame runs
+                done, _ = await asyncio.wait({job.future, pending}, return_when=asyncio.FIRST_COMPLETED)
+                if pending in done and pending.result()["type"] == "websocket.disconnect" and not job.future.done():
+                    job.cancel()
+                    state.metrics.disconnect()
+                    return
+                decision = await job.future
+            except Exception as exc:  # noqa: BLE001 - in-band error, the session continues
+                await _send_error(ws, state, exc, rid, as_msgpack)
+                continue
+            record_frame(state, job, decision)
+            await ws.send_bytes(packb(build_reply(job, decision, binary=True)))
+    except WebSocketDisconnect:
+        return
+    except (RuntimeError, OSError) as exc:  # sending to a socket the client already closed
+        log.debug("websocket closed while sending: %s", exc)
+    finally:
+        if pending is not None:
+            pending.cancel()

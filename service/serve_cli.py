@@ -1,0 +1,84 @@
+"""`bluevla serve`: run the service with uvicorn. Every flag is also a BLUEVLA_* environment variable
+(flags win); unset flags fall through to the environment and then to service.settings.Settings' defaults."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+GATE_KINDS = ("mlp", "random", "speed", "acceleration", "steering", "always", "never")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve", help="serve gated VLA decisions over HTTP and WebSocket",
+        description="Serve POST /v1/act (JSON, msgpack, SSE), /v1/ws (openpi protocol), /healthz, /readyz, "
+                    "/metrics, /v1/info. Each flag is also an environment variable BLUEVLA_<FLAG>.")
+    # default=None everywhere: an unset flag must not hide the environment variable
+    p.add_argument("--backbone", help="preset (tiny | simlingo-1b) or a saved backbone directory [tiny]")
+    p.add_argument("--gate", help="gate .onnx file (gate kind mlp) [the backbone's default gate]")
+    p.add_argument("--threshold", type=float, help="language iff gate p >= threshold [the gate's own]")
+    p.add_argument("--gate-kind", dest="gate_kind", choices=GATE_KINDS, help="gate kind [mlp]")
+    p.add_argument("--seed", type=int, help="seed for presets built from a config and random gates [0]")
+    p.add_argument("--host", help="bind address [127.0.0.1]")
+    p.add_argument("--port", type=int, help="port, 0 picks a free one [8000]")
+    p.add_argument("--queue-size", dest="queue_size", type=int, help="frames that may wait; more get 429 [8]")
+    p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
+                   help="request body / WebSocket message limit, larger gets 413 [8388608]")
+    p.add_argument("--retry-after-s", dest="retry_after_s", type=int, help="Retry-After sent with 429/503 [1]")
+    p.add_argument("--record", type=Path, metavar="DIR", help="record gate features of served frames to DIR")
+    p.add_argument("--record-mode", dest="record_mode", choices=("all", "opt-in"),
+                   help="record every frame, or only observations with record: true [all]")
+    p.add_argument("--log-level", dest="log_level", choices=("critical", "error", "warning", "info", "debug"),
+                   help="log level [info]")
+    p.set_defaults(func=serve)
+
+
+def serve(args: argparse.Namespace) -> int:
+    import logging
+    import os
+    import sys
+
+    import uvicorn
+    from pydantic import ValidationError
+
+    from service.app import create_app
+    from service.settings import settings_from_args
+
+    try:
+        settings = settings_from_args(args)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        name = str(first["loc"][0]) if first["loc"] else "settings"
+        raise ValueError(f"--{name.replace('_', '-')} / BLUEVLA_{name.upper()}: {first['msg']}") from None
+    if settings.gate is not None and not Path(settings.gate).is_file():
+        raise FileNotFoundError(f"--gate: no such file: {settings.gate}")
+    if settings.gate is not None and settings.gate_kind != "mlp":
+        raise ValueError(f"--gate: a gate file needs --gate-kind mlp, not {settings.gate_kind}")
+    backbone = Path(settings.backbone)
+    if ("/" in settings.backbone or backbone.exists()) and not backbone.is_dir():
+        raise FileNotFoundError(f"--backbone: no such directory: {settings.backbone}")
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    server: uvicorn.Server | None = None
+    failed: list[BaseException] = []
+
+    def stop_on_failure(exc: BaseException) -> None:  # worker thread: loading or warm-up failed
+        failed.append(exc)
+        if server is not None:
+            server.should_exit = True
+
+    app = create_app(settings, on_failure=stop_on_failure)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level,
+        ws_max_size=max(4 * settings.max_body_bytes, 16 * 1024 * 1024),  # larger frames get an in-band 413 first
+        timeout_graceful_shutdown=10,
+    )
+    server = uvicorn.Server(config)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the product never reaches a model hub
+    server.run()
+    if failed:
+        print(f"bluevla serve: error: the policy failed to load: {type(failed[0]).__name__}: {failed[0]}",
+              file=sys.stderr)
+        return 1
+    return 0

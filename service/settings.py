@@ -1,0 +1,45 @@
+"""One frozen settings object per server process: defaults < `BLUEVLA_*` environment variables < CLI flags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """What `bluevla serve` runs with. Every field is also the env var BLUEVLA_<FIELD> and the flag --<field>."""
+
+    model_config = SettingsConfigDict(env_prefix="BLUEVLA_", frozen=True, extra="forbid")
+
+    # the policy (passed to models.load_policy)
+    backbone: str = "tiny"  # preset name (tiny | simlingo-1b) or a saved backbone directory
+    gate: str | None = None  # gate .onnx file; None: the backbone's default gate
+    threshold: float | None = Field(None, ge=0.0, le=1.0)  # language iff p >= threshold; None: the gate's own
+    gate_kind: str = "mlp"  # mlp | random | speed | acceleration | steering | always | never
+    seed: int = 0  # seed for presets built from a config (tiny) and for the random gate
+
+    # the HTTP server
+    host: str = "127.0.0.1"  # loopback unless told otherwise
+    port: int = Field(8000, ge=0, le=65535)  # 0: pick a free port
+    queue_size: int = Field(8, ge=1)  # frames that may wait for the worker; more get 429 at once
+    max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)  # request body / WebSocket message limit → 413
+    retry_after_s: int = Field(1, ge=0)  # Retry-After seconds sent with 429 and 503
+    log_level: str = "info"
+
+    # metrics windows
+    fps_window_s: float = Field(10.0, gt=0)  # bluevla_fps counts frames finished in the last this many seconds
+    ratio_window_frames: int = Field(200, ge=1)  # bluevla_language_activation_ratio over the last N frames
+
+    # feature recording (models.features.FeatureRecorder)
+    record: Path | None = None  # directory for recorded gate features; None: off
+    record_mode: Literal["all", "opt-in"] = "all"  # all frames, or only frames whose observation says record: true
+
+
+def settings_from_args(args: Any) -> Settings:
+    """CLI namespace → Settings; flags left at None fall through to the environment and the defaults."""
+    names = Settings.model_fields.keys()
+    given = {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+    return Settings(**given)

@@ -1,0 +1,225 @@
+"""The one inference worker: a thread that owns the policy and takes frames from a bounded queue.
+
+Frames are scheduled in this one place (where cross-session batching would go), the event loop never runs
+model code, and a full queue is refused at once (`QueueFull` → 429) instead of letting latency grow. Each job
+carries a cancel flag that the route sets when its client goes away; the policy polls it between stages and
+tokens (`cancelled=`), and a job cancelled while still queued is skipped without touching the model.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from clients.protocol import Observation, ProtocolError
+from models.types import Cancelled, EgoState
+from service.metrics import ServiceMetrics
+
+log = logging.getLogger("bluevla.worker")
+_INPUT_FIELDS = ("image", "speed", "target_points", "mode", "ego")
+
+
+class QueueFull(Exception):
+    """The bounded queue has no room: answer 429 with Retry-After."""
+
+
+class NotReady(Exception):
+    """The policy is not loaded and warmed up yet: answer 503."""
+
+
+@dataclass
+class Job:
+    """One frame in flight. `events` (streaming only) receives ("gate", p, language), ("token", piece) ... and
+    finally ("done",), always in that order (call_soon_threadsafe keeps the worker's order)."""
+
+    obs: Observation
+    loop: asyncio.AbstractEventLoop
+    request_id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    received: float = field(default_factory=time.monotonic)  # monotonic seconds when the request arrived
+    events: asyncio.Queue | None = None
+    future: asyncio.Future = field(init=False)  # resolves to a Decision, or raises
+    started: float | None = None  # monotonic seconds when the worker took it
+    _cancel: threading.Event = field(default_factory=threading.Event)
+
+    def __post_init__(self) -> None:
+        self.future = self.loop.create_future()
+        # a client that left never reads its future: mark the exception seen so asyncio does not warn
+        self.future.add_done_callback(lambda f: f.cancelled() or f.exception())
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
+    def queue_ms(self) -> float:
+        return 1000.0 * ((self.started or time.monotonic()) - self.received)
+
+    def _post(self, fn: Callable, *args: Any) -> None:
+        """Hand something to the event loop from the worker thread (the loop may be gone at shutdown)."""
+        try:
+            self.loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:
+            pass
+
+    def _emit(self, *event: Any) -> None:
+        if self.events is not None:
+            self._post(self.events.put_nowait, event)
+
+    def _resolve(self, result: Any = None, error: BaseException | None = None) -> None:
+        def settle() -> None:
+            if self.future.done():
+                return
+            if error is not None:
+                self.future.set_exception(error)
+            else:
+                self.future.set_result(result)
+
+        self._post(settle)
+        self._emit("done")  # after every gate/token event: the stream reader stops here
+
+
+def input_error(exc: ValueError) -> ProtocolError:
+    """The policy's ValueError("<field>: ...") → ProtocolError naming that field (422)."""
+    text = str(exc)
+    name = text.split(":", 1)[0].strip()
+    if name in _INPUT_FIELDS:
+        kind = "invalid_image" if name == "image" else "invalid_field"
+        return ProtocolError(kind, text.split(":", 1)[1].strip(), field=name)
+    return ProtocolError("invalid_field", text)
+
+
+def _ego_state(obs: Observation) -> EgoState | None:
+    if obs.ego is None:
+        return None
+    e = obs.ego
+    return EgoState(x=e.x, y=e.y, yaw=e.yaw, speed=e.speed, acceleration=e.acceleration, steer=e.steer)
+
+
+def recording_meta(job: Job, decision: Any) -> dict[str, Any]:
+    """The row models.features.FeatureRecorder stores next to the hidden state."""
+    obs, ego = job.obs, job.obs.ego
+    meta: dict[str, Any] = {
+        "route_id": obs.route_id or "", "seed": obs.seed, "frame": obs.frame,
+        "speed": ego.speed if ego else obs.speed,
+        "mode": decision.mode, "gate_prob": float(decision.gate_prob), "language": bool(decision.language),
+        "branch": "language" if decision.language else "direct", "request_id": job.request_id, "time": time.time(),
+    }
+    if ego is not None:
+        meta.update(x=ego.x, y=ego.y, yaw=ego.yaw, acceleration=ego.acceleration, steer=ego.steer)
+    return {k: v for k, v in meta.items() if v is not None}
+
+
+class InferenceWorker:
+    """Owns the policy on one thread. `start(load)` loads and warms up there; `ready` is set after warm-up."""
+
+    def __init__(self, metrics: ServiceMetrics, queue_size: int, recorder: Any = None, record_all: bool = True):
+        self.metrics = metrics
+        self.recorder = recorder  # models.features.FeatureRecorder or None
+        self.record_all = record_all  # False: only frames whose observation asks (record: true)
+        self._queue: queue.Queue[Job | None] = queue.Queue(maxsize=queue_size)
+        self._thread: threading.Thread | None = None
+        self.policy: Any = None
+        self.info: dict[str, Any] = {}
+        self.ready = threading.Event()
+        self.failure: BaseException | None = None  # why loading or warm-up failed
+        self.frames_recorded = 0
+
+    def start(self, load: Callable[[], Any], on_failure: Callable[[BaseException], None] | None = None) -> None:
+        def run() -> None:
+            try:
+                policy = load()
+                policy.warmup()  # one frame through every branch, before /readyz says 200
+                self.policy, self.info = policy, policy.info()
+                gate = self.info.get("gate", {})
+                self.metrics.set_model(str(self.info.get("backbone")), gate.get("sha256"), float(policy.threshold))
+            except BaseException as exc:  # noqa: BLE001 - reported through /readyz and the start-up log
+                log.exception("loading or warming up the policy failed")
+                self.failure = exc
+                if on_failure is not None:
+                    on_failure(exc)
+                return
+            self.ready.set()
+            self._serve()
+
+        self._thread = threading.Thread(target=run, name="bluevla-inference", daemon=True)
+        self._thread.start()
+
+    def submit(self, job: Job) -> None:
+        if not self.ready.is_set():
+            raise NotReady("the policy is still loading or warming up" if self.failure is None
+                           else f"the policy failed to load: {self.failure}")
+        try:
+            self._queue.put_nowait(job)
+        except queue.Full:
+            raise QueueFull(f"{self._queue.maxsize} frames already waiting") from None
+        self.metrics.waiting.inc()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Finish the frame in hand, drop the queued ones (their clients get an error), join the thread."""
+        while True:
+            try:
+                job = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if job is not None:
+                self.metrics.waiting.dec()
+                job._resolve(error=RuntimeError("server shutting down"))
+        if self._thread is not None and self._thread.is_alive():
+            try:
+                self._queue.put(None, timeout=timeout)
+            except queue.Full:
+                pass
+            self._thread.join(timeout)
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def _serve(self) -> None:
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            self.metrics.waiting.dec()
+            if job.cancelled:  # its client left while it waited
+                job._resolve(error=Cancelled())
+                continue
+            job.started = time.monotonic()
+            self.metrics.running.inc()
+            try:
+                decision = self._infer(job)
+            except Cancelled as exc:
+                job._resolve(error=exc)
+            except ValueError as exc:
+                job._resolve(error=input_error(exc))
+            except Exception as exc:  # noqa: BLE001 - one bad frame must not kill the worker
+                log.exception("inference failed for request %s", job.request_id)
+                job._resolve(error=exc)
+            else:
+                job._resolve(decision)
+            finally:
+                self.metrics.running.dec()
+
+    def _infer(self, job: Job) -> Any:
+        obs = job.obs
+        decision = self.policy.infer(
+            obs.image, obs.speed, obs.target_points, obs.mode, ego=_ego_state(obs),
+            on_gate=lambda p, language: job._emit("gate", float(p), bool(language)),
+            on_token=(lambda piece: job._emit("token", piece)) if job.events is not None else None,
+            cancelled=lambda: job.cancelled,
+        )
+        if self.recorder is not None and (self.record_all or obs.record):
+            try:
+                self.recorder.write(decision.hidden, recording_meta(job, decision))
+                self.frames_recorded += 1
+            except Exception:  # noqa: BLE001 - a full disk loses the row, not the client's answer
+                log.exception("recording features for request %s failed", job.request_id)
+                self.metrics.error("record")
+        return decision
