@@ -180,3 +180,21 @@ def test_state_dict_export_round_trips(tmp_path):
     assert np.max(np.abs(gate.probabilities(x) - want)) <= 1e-5
     torch.save({"wrong.weight": torch.zeros(2)}, tmp_path / "bad.pt")
     assert main(["gate", "export", str(tmp_path / "bad.pt"), "--out", str(tmp_path / "x.onnx")]) == 2
+
+
+def test_calibrate_recomputes_probabilities_through_a_gate(imported_gate, tmp_path):
+    from models.features import FeatureRecorder
+    from models.gate import load_onnx_gate
+    from models.gate_calibrate import load_scores
+
+    gate = load_onnx_gate(imported_gate)
+    hidden = 3 * np.random.default_rng(4).standard_normal((50, 896)).astype(np.float32)
+    with FeatureRecorder(tmp_path / "feat", shard_rows=16) as recorder:
+        for h in hidden:
+            recorder.write(h, {"gate_prob": 0.0})  # recorded p deliberately wrong: --gate must not read it
+    recomputed = load_scores(tmp_path / "feat", gate=imported_gate)
+    np.testing.assert_allclose(recomputed, gate.probabilities(hidden), atol=1e-7)
+    out = tmp_path / "cal.json"
+    assert main(["gate", "calibrate", "--features", str(tmp_path / "feat"), "--gate", str(imported_gate),
+                 "--target-ratio", "0.2", "--json", str(out)]) == 0
+    assert abs(json.loads(out.read_text())["achieved_ratio"] - 0.2) <= 1 / 50
