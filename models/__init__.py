@@ -54,5 +54,6 @@ def load_policy(
 
         if threshold is not None:
             gate_params["threshold"] = threshold
+        gate_params.setdefault("seed", seed)
         gate_obj = make_baseline_gate(gate_kind, **gate_params)
     return Policy(model, gate_obj, max_new_tokens=max_new_tokens)
