@@ -127,3 +127,19 @@ def test_tiling_rule_for_other_aspect_ratios():
 def test_other_aspect_ratio_runs_end_to_end(tiny_policy):
     d = tiny_policy.infer(np.full((448, 448, 3), 80, np.uint8), 3.0, np.ones((2, 2)), mode="direct")
     assert d.route.shape == (20, 2) and np.all(np.isfinite(d.route))
+
+
+def test_simlingo_1b_preset_has_internvl2_1b_dimensions():
+    """Built on the meta device (no memory, no init): the shapes and parameter count of InternVL2-1B."""
+    from models.backbone import SimLingoBackbone
+    from models.tokenizer import build_tokenizer
+
+    with torch.device("meta"):
+        model = SimLingoBackbone(preset("simlingo-1b"), build_tokenizer())
+    vision = sum(p.numel() for p in model.vlm.model.vision_tower.parameters())
+    language = sum(p.numel() for p in model.vlm.model.language_model.parameters())
+    assert 300e6 < vision < 310e6  # InternViT-300M
+    assert 490e6 < language < 500e6  # Qwen2-0.5B (tied LM head)
+    assert model.vlm.model.multi_modal_projector.linear_1.in_features == 4096
+    assert model.vlm.lm_head.out_features == 151_655
+    assert len(model.vlm.model.language_model.layers) == 24
