@@ -13,8 +13,10 @@ PERCENTILES = (50, 90, 99)
 
 
 def latency_summary(latencies_ms: list[float] | np.ndarray) -> dict[str, float | None]:
-    """{"mean", "p50", "p90", "p99"} in ms (linear-interpolated percentiles); all None when empty."""
+    """{"mean", "p50", "p90", "p99"} in ms (linear-interpolated percentiles) over the finite values; all None
+    when there are none (a reply without server_timing is recorded as NaN)."""
     values = np.asarray(latencies_ms, dtype=np.float64)
+    values = values[np.isfinite(values)]
     if values.size == 0:
         return {"mean": None, **{f"p{q}": None for q in PERCENTILES}}
     summary = {"mean": float(values.mean())}

@@ -1,0 +1,225 @@
+"""The load test: the same workload three times (gate, forced language, forced direct) against one service.
+
+Workloads: closed-loop sessions (each sends its next frame when the reply is in, at `fps` or as fast as replies
+come) or open-loop Poisson arrivals at `rate` with at most `max_concurrency` frames in flight (one connection per
+slot; an arrival waits for a free slot). Warm-up frames are sent first, one at a time, and kept out of the
+statistics. A pass is bounded by `frames` (measured frames, all sessions together) or `duration_s`, and every
+request by the client timeout, so a pass always ends. Around each pass the server's /metrics is scraped so the
+report carries the server's own frame and language-frame counts next to the client's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import httpx
+
+from clients.http_client import AsyncHttpPolicy
+from clients.loadtest_frames import LoadFrame
+from clients.loadtest_stats import PassRecord, compare_passes, poisson_arrivals
+from clients.policy_client import ClientError, http_base
+from clients.ws_client import AsyncWebsocketPolicy
+
+MODES = ("gate", "language", "direct")
+_FRAMES_LINE = re.compile(r'^bluevla_frames_total\{[^}]*branch="(\w+)"[^}]*\}\s+([0-9.eE+-]+)$', re.M)
+
+
+@dataclass(frozen=True)
+class LoadtestConfig:
+    url: str  # the service, http://HOST:PORT (ws:// accepted)
+    protocol: str = "http"  # http | ws
+    fmt: str = "msgpack"  # HTTP body: msgpack | json
+    sessions: int = 1  # closed loop: concurrent sessions, one connection each
+    fps: float | None = None  # closed loop: frames/s per session; None = next frame as soon as the reply is in
+    rate: float | None = None  # open loop: Poisson arrivals per second (set → open loop)
+    max_concurrency: int = 4  # open loop: frames in flight at most
+    frames: int | None = None  # measured frames per pass (all sessions together)
+    duration_s: float | None = None  # or: measured seconds per pass
+    warmup: int = 2  # frames per pass sent before measuring, one at a time, not in the statistics
+    timeout_s: float = 60.0  # per reply
+    ready_timeout_s: float = 120.0  # wait-for-ready on connect
+    seed: int = 0  # Poisson schedule seed (the same in every pass)
+    modes: tuple[str, ...] = MODES
+
+    def check(self) -> None:
+        if self.protocol not in ("http", "ws"):
+            raise ValueError(f"--protocol: expected http or ws, got {self.protocol!r}")
+        if self.frames is None and self.duration_s is None:
+            raise ValueError("give --frames N or --duration S so the load test is bounded")
+        if self.frames is not None and self.frames < 1:
+            raise ValueError(f"--frames: must be >= 1, got {self.frames}")
+        if self.duration_s is not None and not 0 < self.duration_s <= 3600:
+            raise ValueError(f"--duration: must be in (0, 3600] s, got {self.duration_s}")
+        if self.sessions < 1 or self.max_concurrency < 1:
+            raise ValueError("--sessions and --max-concurrency must be >= 1")
+        if self.fps is not None and self.fps <= 0:
+            raise ValueError(f"--fps: must be > 0, got {self.fps}")
+        if self.rate is not None and self.rate <= 0:
+            raise ValueError(f"--rate: must be > 0, got {self.rate}")
+        if self.warmup < 0:
+            raise ValueError(f"--warmup: must be >= 0, got {self.warmup}")
+        for mode in self.modes:
+            if mode not in MODES:
+                raise ValueError(f"mode: expected one of {'|'.join(MODES)}, got {mode!r}")
+
+    @property
+    def open_loop(self) -> bool:
+        return self.rate is not None
+
+
+async def open_client(config: LoadtestConfig):
+    kwargs = {"timeout_s": config.timeout_s, "ready_timeout_s": config.ready_timeout_s}
+    if config.protocol == "ws":
+        return await AsyncWebsocketPolicy.open(config.url, **kwargs)
+    return await AsyncHttpPolicy.open(config.url, fmt=config.fmt, **kwargs)
+
+
+async def scrape_frame_counts(client: httpx.AsyncClient) -> dict[str, float]:
+    """{"language": n, "direct": n} from the server's bluevla_frames_total{branch}; {} when /metrics is absent."""
+    try:
+        response = await client.get("/metrics")
+    except httpx.HTTPError:
+        return {}
+    if response.status_code != 200:
+        return {}
+    return {branch: float(value) for branch, value in _FRAMES_LINE.findall(response.text)}
+
+
+def _observation(frame: LoadFrame, mode: str, index: int, session: str) -> dict:
+    return {"image": frame.image, "speed": frame.speed, "target_points": frame.target_points, "mode": mode,
+            "route_id": session, "frame": index}
+
+
+class _PassRunner:
+    """Runs one pass: warm-up, then the closed- or open-loop workload, filling a PassRecord."""
+
+    def __init__(self, config: LoadtestConfig, frames: list[LoadFrame], mode: str, on_frame: Callable[[], None]):
+        self.config, self.frames, self.mode, self.on_frame = config, frames, mode, on_frame
+        self.record = PassRecord(mode)
+        self._issued = 0
+        self._start = 0.0
+
+    def _claim(self) -> int | None:
+        """The next frame index, or None once the pass's bound is reached."""
+        c = self.config
+        if c.frames is not None and self._issued >= c.frames:
+            return None
+        if c.duration_s is not None and time.perf_counter() - self._start >= c.duration_s:
+            return None
+        self._issued += 1
+        return self._issued - 1
+
+    async def _send(self, client, index: int, session: str, *, measured: bool = True) -> bool | None:
+        """One frame; returns whether the language branch ran (None on error)."""
+        obs = _observation(self.frames[index % len(self.frames)], self.mode, index, session)
+        sent = time.perf_counter()
+        try:
+            reply = await client.infer(obs)
+        except ClientError as exc:
+            if measured:
+                self.record.add_error(exc.kind)
+            return None
+        except Exception as exc:  # noqa: BLE001 - an unexpected failure is counted, the pass goes on
+            if measured:
+                self.record.add_error(type(exc).__name__)
+            return None
+        client_ms = (time.perf_counter() - sent) * 1000.0
+        language = bool(reply["language"])
+        if measured:
+            self.record.client_ms.append(client_ms)
+            self.record.server_ms.append(float(reply["server_timing"].get("total_ms", math.nan)))
+            self.record.language.append(language)
+            self.on_frame()
+        return language
+
+    async def run(self, clients: list) -> PassRecord:
+        for i in range(self.config.warmup):
+            language = await self._send(clients[0], i, f"warmup-{self.mode}", measured=False)
+            if language is not None:
+                self.record.warmup_frames += 1
+                self.record.warmup_language += int(language)
+        self._start = time.perf_counter()
+        if self.config.open_loop:
+            await self._open_loop(clients)
+        else:
+            await asyncio.gather(*(self._session(client, s) for s, client in enumerate(clients)))
+        self.record.elapsed_s = time.perf_counter() - self._start
+        return self.record
+
+    async def _session(self, client, session: int) -> None:
+        done, started = 0, time.perf_counter()
+        period = 1.0 / self.config.fps if self.config.fps else 0.0
+        next_at = started
+        while (index := self._claim()) is not None:
+            if await self._send(client, index, f"loadtest-{session}") is not None:
+                done += 1
+            if period:
+                next_at = max(next_at + period, time.perf_counter())  # late: send now, no catch-up burst
+                await asyncio.sleep(max(0.0, next_at - time.perf_counter()))
+        if done:
+            self.record.session_rates.append(done / (time.perf_counter() - started))
+
+    async def _open_loop(self, clients: list) -> None:
+        c = self.config
+        arrivals = poisson_arrivals(c.rate, seed=c.seed, duration_s=c.duration_s, max_arrivals=c.frames)
+        pool: asyncio.Queue = asyncio.Queue()
+        for client in clients:
+            pool.put_nowait(client)
+
+        async def arrival(index: int, at_s: float) -> None:
+            await asyncio.sleep(max(0.0, self._start + at_s - time.perf_counter()))
+            client = await pool.get()  # waits while max_concurrency frames are in flight
+            try:
+                await self._send(client, index, f"loadtest-open-{index % len(clients)}")
+            finally:
+                pool.put_nowait(client)
+
+        self._issued = len(arrivals)
+        await asyncio.gather(*(arrival(i, float(t)) for i, t in enumerate(arrivals)))
+
+
+async def run_loadtest(
+    config: LoadtestConfig, frames: list[LoadFrame], on_frame: Callable[[str], None] | None = None
+) -> dict:
+    """All passes → the report dict (see `bluevla loadtest --help` for its fields)."""
+    config.check()
+    if not frames:
+        raise ValueError("no frames to send")
+    on_frame = on_frame or (lambda mode: None)
+    passes, samples, server_counts = {}, {}, {}
+    info: dict = {}
+    async with httpx.AsyncClient(base_url=http_base(config.url), timeout=10.0, trust_env=False) as ops:
+        for mode in config.modes:
+            n_clients = config.max_concurrency if config.open_loop else config.sessions
+            clients = [await open_client(config) for _ in range(n_clients)]
+            info = info or clients[0].metadata
+            try:
+                before = await scrape_frame_counts(ops)
+                record = await _PassRunner(config, frames, mode, lambda m=mode: on_frame(m)).run(clients)
+                after = await scrape_frame_counts(ops)
+            finally:
+                for client in clients:
+                    await client.close()
+            passes[mode] = record.summary()
+            samples[mode] = {"client_ms": record.client_ms, "server_ms": record.server_ms, "language": record.language}
+            if before or after:
+                server_counts[mode] = {
+                    "frames": sum(after.values()) - sum(before.values()),
+                    "language_frames": after.get("language", 0.0) - before.get("language", 0.0),
+                }
+    report = {
+        "config": {**asdict(config), "modes": list(config.modes)},
+        "server": info,
+        "frames_source": None,  # set by the caller
+        "passes": passes,
+        "server_frames": server_counts,  # /metrics deltas per pass (warm-up frames included)
+        "samples": samples,
+    }
+    if all(m in passes for m in MODES):
+        report.update(compare_passes(passes))
+    return report
