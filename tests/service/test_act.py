@@ -80,7 +80,7 @@ def test_sse_stream_gate_then_text_then_action(client, frame):
     gate, action = events[0][1], events[-1][1]
     assert gate["language"] is True and action["language"] is True and gate["request_id"] == action["request_id"]
     assert "".join(data["piece"] for name, data in events if name == "text") == action["text"]
-    assert len(names) - 2 == action["generated_tokens"]
+    assert 0 < len(names) - 2 <= action["generated_tokens"]  # a piece per token that decodes to text
     direct = _events(client.post("/v1/act?stream=true", content=json_body(frame, "direct"), headers=JSON).text)
     assert [name for name, _ in direct] == ["gate", "action"] and direct[1][1]["language"] is False
 
