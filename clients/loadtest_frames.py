@@ -62,7 +62,8 @@ def synthetic_frames(count: int, image_size: tuple[int, int], seed: int = 0) -> 
     dashed centre line, a few vehicles as boxes, sensor noise) with speeds in [0, 15) m/s and target points
     curving left or right, so that the gate sees varied inputs. The same seed gives the same frames."""
     height, width = image_size
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # pictures
+    kinematics = np.random.default_rng([seed, 1])  # speeds and targets: the same at every image size
     rows = np.arange(height)[:, None]
     cols = np.arange(width)[None, :]
     frames = []
@@ -84,9 +85,10 @@ def synthetic_frames(count: int, image_size: tuple[int, int], seed: int = 0) -> 
             left = int(rng.integers(0, max(1, width - size)))
             image[top:top + size // 2, left:left + size] = rng.integers(0, 256, size=3)
         image = np.clip(image.astype(np.int16) + rng.integers(0, 10, size=image.shape), 0, 255).astype(np.uint8)
-        speed = float(rng.uniform(0.0, 15.0))
-        lateral = float(rng.uniform(-3.0, 3.0))
-        targets = np.array([[rng.uniform(5.0, 15.0), lateral / 2], [rng.uniform(20.0, 35.0), lateral]], np.float32)
+        speed = float(kinematics.uniform(0.0, 15.0))
+        lateral = float(kinematics.uniform(-3.0, 3.0))
+        targets = np.array([[kinematics.uniform(5.0, 15.0), lateral / 2], [kinematics.uniform(20.0, 35.0), lateral]],
+                           np.float32)
         frames.append(LoadFrame(image, speed, targets))
     return frames
 

@@ -1,0 +1,145 @@
+"""`bluevla loadtest` and the client library against a real `bluevla serve` process (tiny backbone).
+
+The server runs the speed baseline gate (language iff the frame's speed >= its feature threshold, 8 m/s), so the activation ratio of the gate
+pass is known in advance from the synthetic frames' speeds; the report is checked against the server's own
+/metrics (frames and language frames), and the speedup against the ideal speedup from the report's own numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from clients.carla_agent import CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, EARTH_RADIUS_M, CarlaDriver
+from clients.http_client import HttpPolicy
+from clients.loadtest_frames import synthetic_frames
+from clients.ws_client import WebsocketPolicy
+
+pytestmark = pytest.mark.slow
+
+BLUEVLA = Path(sys.executable).with_name("bluevla")
+FRAMES, WARMUP, SEED = 4, 1, 2  # per pass; synthetic frames of seed 2 have speeds 13.4, 0.6, 1.6, 2.3 m/s
+_FRAMES_TOTAL = "bluevla_frames_total"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def frame_counts(base: str) -> dict[str, float]:
+    """{branch: frames} from /metrics."""
+    text = httpx.get(f"{base}/metrics", timeout=10, trust_env=False).text
+    counts = {}
+    for line in text.splitlines():
+        if line.startswith(_FRAMES_TOTAL + "{"):
+            labels, value = line.rsplit(" ", 1)
+            counts[labels.split('branch="')[1].split('"')[0]] = float(value)
+    return counts
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    port = _free_port()
+    log = tmp_path_factory.mktemp("serve-loadtest") / "serve.log"
+    env = os.environ | {"HF_HUB_OFFLINE": "1"}
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            [str(BLUEVLA), "serve", "--port", str(port), "--gate-kind", "speed", "--log-level", "warning"], stdout=out, stderr=subprocess.STDOUT, env=env)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 300
+    try:
+        while True:
+            assert proc.poll() is None, f"server exited early:\n{log.read_text()}"
+            assert time.monotonic() < deadline, f"server never became ready:\n{log.read_text()}"
+            try:
+                if httpx.get(f"{base}/readyz", timeout=5, trust_env=False).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        yield base
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def test_loadtest_report_agrees_with_server_metrics(server, tmp_path):
+    gate = httpx.get(f"{server}/v1/info", timeout=10, trust_env=False).json()["policy"]["gate"]
+    assert gate["kind"] == "speed"
+    speeds = [f.speed for f in synthetic_frames(FRAMES, (512, 1024), seed=SEED)]
+    expected_rho = sum(s >= gate["source"]["feature_threshold"] for s in speeds) / FRAMES
+    assert 0 < expected_rho < 1  # the gate pass mixes both branches
+    out = tmp_path / "loadtest.json"
+    before = frame_counts(server)
+    run = subprocess.run(
+        [str(BLUEVLA), "loadtest", "--url", server, "--protocol", "ws", "--source", "synthetic",
+         "--distinct-frames", str(FRAMES), "--frames", str(FRAMES), "--warmup", str(WARMUP), "--seed", str(SEED),
+         "--json", str(out)], capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    after = frame_counts(server)
+    report = json.loads(out.read_text())
+    passes = report["passes"]
+
+    # client and server count the same frames, warm-up included, per pass and in total
+    client_frames = sum(p["frames"] + p["warmup_frames"] for p in passes.values())
+    client_language = sum(p["language_frames"] + p["warmup_language_frames"] for p in passes.values())
+    assert sum(after.values()) - sum(before.values()) == client_frames == 3 * (FRAMES + WARMUP)
+    assert after["language"] - before["language"] == client_language
+    for mode, counts in report["server_frames"].items():
+        p = passes[mode]
+        assert counts["frames"] == p["frames"] + p["warmup_frames"]
+        assert counts["language_frames"] == p["language_frames"] + p["warmup_language_frames"]
+
+    assert all(p["errors"] == 0 and p["frames"] == FRAMES for p in passes.values())
+    assert passes["gate"]["activation_ratio"] == pytest.approx(expected_rho)
+    assert passes["language"]["activation_ratio"] == 1.0 and passes["direct"]["activation_ratio"] == 0.0
+    # language frames cost more than direct ones, and gating lands close to its ideal
+    assert passes["language"]["latency_ms"]["mean"] > passes["direct"]["latency_ms"]["mean"]
+    assert report["speedup"] > 1.0
+    assert report["speedup"] == pytest.approx(report["ideal_speedup"], rel=0.4)
+    assert report["server_speedup"] == pytest.approx(report["server_ideal_speedup"], rel=0.4)
+    for p in passes.values():  # the client sees at least the server's time, plus transport
+        assert p["latency_ms"]["mean"] >= p["server_latency_ms"]["mean"] > 0
+    assert "ideal at rho" in run.stdout
+
+
+def _location_to_gps(x: float, y: float) -> tuple[float, float]:
+    return 360.0 * math.atan(math.exp(-y / EARTH_RADIUS_M)) / math.pi - 90.0, x * 180.0 / (math.pi * EARTH_RADIUS_M)
+
+
+def test_clients_and_carla_driver_against_the_real_service(server):
+    frame = synthetic_frames(1, (512, 1024), seed=3)[0]
+    with WebsocketPolicy(server) as ws, HttpPolicy(server, fmt="json") as http:
+        assert ws.metadata["backbone"] == http.metadata["backbone"] == "tiny"
+        obs = {"image": frame.image, "speed": 3.0, "target_points": frame.target_points, "mode": "direct", "frame": 7}
+        a, b = ws.infer(obs), http.infer(obs)
+        assert a["frame"] == b["frame"] == 7 and a["route"].shape == (20, 2)
+        assert np.allclose(a["route"], b["route"], atol=1e-4)  # same frame, same policy, either transport
+
+        driver = CarlaDriver(http, mode="direct", route_id="e2e-carla")
+        driver.set_route_gps([_location_to_gps(x, 0.0) for x in (0.0, 20.0, 40.0, 60.0)])
+        bgra = np.concatenate([frame.image[..., ::-1], np.full((512, 1024, 1), 255, np.uint8)], axis=2)
+        sensors = {CAMERA_ID: (0, bgra), IMU_ID: (0, np.array([0, 0, 9.8, 0, 0, 0, math.pi / 2])),
+                   GNSS_ID: (0, np.array([*_location_to_gps(0.0, 0.0), 0.0])), SPEED_ID: (0, {"speed": 3.0})}
+        step = driver.step(sensors)
+    assert step.error is None and step.language is False
+    assert -1.0 <= step.control.steer <= 1.0 and 0.0 <= step.control.throttle <= 1.0
+    assert np.allclose(step.target_points, [[20.0, 0.0], [40.0, 0.0]], atol=0.05)
