@@ -79,7 +79,7 @@ class ServiceMetrics:
 
     def set_model(self, preset: str, gate_sha256: str | None, threshold: float) -> None:
         self.model_info.clear()
-        self.model_info.labels(preset=preset, gate_sha256=gate_sha256 or "", threshold=f"{threshold:g}").set(1)
+        self.model_info.labels(preset=preset, gate_sha256=gate_sha256 or "", threshold=repr(float(threshold))).set(1)
 
     def observe_frame(self, decision: Any, request_seconds: float) -> None:
         """One answered frame: `decision` is a models.types.Decision (timings in ms)."""

@@ -13,7 +13,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
-from clients.protocol import CONTENT_TYPE_MSGPACK, packb
+from clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, packb
 from service.frames import (
     ClientGone,
     body_is_msgpack,
@@ -53,13 +53,24 @@ def _error_response(state: Any, exc: BaseException, rid: str) -> JSONResponse:
     return JSONResponse(body, status_code=status, headers={"X-Request-ID": rid, **headers})
 
 
+def _wants_stream(request: Request) -> bool:
+    """?stream=true|1|yes|on (or false|0|no|off); anything else is named in a 422."""
+    raw = request.query_params.get("stream")
+    if raw is None or raw.lower() in ("false", "0", "no", "off", ""):
+        return False
+    if raw.lower() in ("true", "1", "yes", "on"):
+        return True
+    raise ProtocolError("invalid_field", f"must be true or false, got {raw!r}", field="stream")
+
+
 @router.post("/v1/act")
-async def act(request: Request, stream: bool = False) -> Response:
+async def act(request: Request) -> Response:
     """One observation in, one decision out."""
     received = time.monotonic()
     state = request.app.state.service
     rid = request_id(request.headers.get("x-request-id"))
     try:
+        stream = _wants_stream(request)
         binary = body_is_msgpack(request.headers.get("content-type"))
         body = await _read_body(request, state.settings.max_body_bytes)
         obs = parse_body(body, binary=binary, record_enabled=state.settings.record is not None)

@@ -216,7 +216,7 @@ def test_metrics_after_traffic_match_the_replies(server, http):
     assert types["bluevla_frames"] == "counter" and value(after, "bluevla_fps") > 0
     info = http.get("/v1/info").json()
     assert value(after, "bluevla_model_info", preset="tiny", gate_sha256=info["gate_sha256"],
-                 threshold=f"{info['threshold']:g}") == 1
+                 threshold=repr(info["threshold"])) == 1
 
 
 def test_sigterm_stops_the_server_cleanly(server):

@@ -89,3 +89,8 @@ def test_sse_error_before_the_gate_is_a_plain_json_error(client, frame):
     broken = P.packb(P.observation_to_wire(P.encode_png(frame[:32, :32])[:50], 4.0, np.eye(2), mode="language"))
     r = client.post("/v1/act?stream=true", content=broken, headers=MSGPACK)
     assert r.status_code == 422 and r.json()["error"]["field"] == "image"
+
+
+def test_stream_flag_must_be_a_boolean(client, frame):
+    r = client.post("/v1/act?stream=maybe", content=msgpack_body(frame), headers=MSGPACK)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "stream"

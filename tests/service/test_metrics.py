@@ -56,7 +56,7 @@ def test_counters_follow_the_traffic(client, frame):
 
     info = client.get("/v1/info").json()
     assert value(after, "bluevla_model_info", preset="tiny", gate_sha256=info["gate_sha256"],
-                 threshold=f"{info['threshold']:g}") == 1
+                 threshold=repr(info["threshold"])) == 1
     assert metric_types(text) | EXPECTED_TYPES == metric_types(text)  # all there, with these types
     assert not any("route" in k or "session" in k for (_, labels) in after for k, _ in labels)
 
