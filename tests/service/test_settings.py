@@ -1,0 +1,39 @@
+"""Settings: defaults < BLUEVLA_* environment < CLI flags, and bad values name the flag."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from service import serve_cli
+from service.settings import Settings, settings_from_args
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser()
+    serve_cli.register(parser.add_subparsers())
+    return parser.parse_args(["serve", *argv])
+
+
+def test_flags_override_environment_which_overrides_defaults(monkeypatch, tmp_path):
+    monkeypatch.setenv("BLUEVLA_QUEUE_SIZE", "5")
+    monkeypatch.setenv("BLUEVLA_PORT", "9100")
+    monkeypatch.setenv("BLUEVLA_RECORD", str(tmp_path))
+    s = settings_from_args(_parse(["--port", "9200", "--gate-kind", "speed", "--threshold", "0.3"]))
+    assert (s.port, s.queue_size, s.record, s.gate_kind, s.threshold) == (9200, 5, tmp_path, "speed", 0.3)
+    assert (s.host, s.backbone, s.max_body_bytes) == ("127.0.0.1", "tiny", 8 * 1024 * 1024)
+    with pytest.raises(Exception):
+        s.port = 1  # frozen: one settings object per process
+
+
+def test_bad_values_are_one_line_errors_naming_the_flag(monkeypatch):
+    monkeypatch.setenv("BLUEVLA_QUEUE_SIZE", "lots")
+    with pytest.raises(ValueError, match="--queue-size / BLUEVLA_QUEUE_SIZE"):
+        serve_cli.serve(_parse([]))
+    monkeypatch.delenv("BLUEVLA_QUEUE_SIZE")
+    with pytest.raises(ValueError, match="--threshold"):
+        serve_cli.serve(_parse(["--threshold", "1.5"]))
+    with pytest.raises(FileNotFoundError, match="--gate"):
+        serve_cli.serve(_parse(["--gate", "/nonexistent/gate.onnx"]))
+    assert Settings().queue_size == 8
