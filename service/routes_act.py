@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import logging
 import time
 from collections.abc import AsyncIterator
 from typing import Any
@@ -28,7 +27,6 @@ from service.frames import (
 from service.worker import Job
 
 router = APIRouter()
-log = logging.getLogger("bluevla.act")
 
 
 async def _read_body(request: Request, limit: int) -> bytes:
@@ -112,12 +110,8 @@ async def _stream(state: Any, request: Request, job: Job) -> Response:
         return Response(status_code=499)
     first = getter.result()
     if first[0] == "done":  # failed (or was cancelled) before the gate
-        try:
-            decision = job.future.result()
-        except Exception as exc:  # noqa: BLE001
-            return _error_response(state, exc, job.request_id)
-        return _error_response(state, RuntimeError(f"no gate event before the result {decision!r:.40}"),
-                               job.request_id)
+        error = job.future.exception() or RuntimeError("the policy answered without calling on_gate")
+        return _error_response(state, error, job.request_id)
 
     async def events() -> AsyncIterator[bytes]:
         finished = False
