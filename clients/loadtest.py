@@ -4,7 +4,8 @@ Workloads: closed-loop sessions (each sends its next frame when the reply is in,
 come) or open-loop Poisson arrivals at `rate` with at most `max_concurrency` frames in flight (one connection per
 slot; an arrival waits for a free slot). Warm-up frames are sent first, one at a time, and kept out of the
 statistics. A pass is bounded by `frames` (measured frames, all sessions together) or `duration_s`, and every
-request by the client timeout, so a pass always ends. Around each pass the server's /metrics is scraped so the
+request by the client timeout, so a pass always ends. The three passes are interleaved in `rounds` rounds, each
+sending its share of every pass, so that a change in background load during the run hits all three alike. Around each pass the server's /metrics is scraped so the
 report carries the server's own frame and language-frame counts next to the client's.
 """
 
@@ -18,10 +19,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import httpx
+import numpy as np
 
 from clients.http_client import AsyncHttpPolicy
 from clients.loadtest_frames import LoadFrame
-from clients.loadtest_stats import PassRecord, compare_passes, poisson_arrivals
+from clients.loadtest_stats import PassRecord, compare_passes, paired_ideal_speedup, poisson_arrivals
 from clients.policy_client import ClientError, http_base
 from clients.ws_client import AsyncWebsocketPolicy
 
@@ -41,6 +43,7 @@ class LoadtestConfig:
     frames: int | None = None  # measured frames per pass (all sessions together)
     duration_s: float | None = None  # or: measured seconds per pass
     warmup: int = 2  # frames per pass sent before measuring, one at a time, not in the statistics
+    rounds: int = 10  # passes interleaved in this many rounds (1: strictly one pass after the other)
     timeout_s: float = 60.0  # per reply
     ready_timeout_s: float = 120.0  # wait-for-ready on connect
     seed: int = 0  # Poisson schedule seed (the same in every pass)
@@ -61,6 +64,8 @@ class LoadtestConfig:
             raise ValueError(f"--fps: must be > 0, got {self.fps}")
         if self.rate is not None and self.rate <= 0:
             raise ValueError(f"--rate: must be > 0, got {self.rate}")
+        if self.rounds < 1:
+            raise ValueError(f"--rounds: must be >= 1, got {self.rounds}")
         if self.warmup < 0:
             raise ValueError(f"--warmup: must be >= 0, got {self.warmup}")
         for mode in self.modes:
@@ -96,20 +101,24 @@ def _observation(frame: LoadFrame, mode: str, index: int, session: str) -> dict:
 
 
 class _PassRunner:
-    """Runs one pass: warm-up, then the closed- or open-loop workload, filling a PassRecord."""
+    """One pass (one mode): warm-up, then its share of the workload in each round, filling a PassRecord."""
 
     def __init__(self, config: LoadtestConfig, frames: list[LoadFrame], mode: str, on_frame: Callable[[], None]):
         self.config, self.frames, self.mode, self.on_frame = config, frames, mode, on_frame
         self.record = PassRecord(mode)
-        self._issued = 0
-        self._start = 0.0
+        self._issued = 0  # frame indices handed out so far (they continue across rounds)
+        self._limit = 0  # closed loop: cumulative frame bound at the end of this round
+        self._round_start = 0.0
+        self._session_time: dict[int, list[float]] = {}  # session -> [frames done, seconds]
+        self._arrivals = (poisson_arrivals(config.rate, seed=config.seed, duration_s=config.duration_s,
+                                           max_arrivals=config.frames) if config.open_loop else None)
 
     def _claim(self) -> int | None:
-        """The next frame index, or None once the pass's bound is reached."""
+        """The next frame index, or None once this round's bound is reached."""
         c = self.config
-        if c.frames is not None and self._issued >= c.frames:
+        if c.frames is not None and self._issued >= self._limit:
             return None
-        if c.duration_s is not None and time.perf_counter() - self._start >= c.duration_s:
+        if c.duration_s is not None and time.perf_counter() - self._round_start >= c.duration_s / c.rounds:
             return None
         self._issued += 1
         return self._issued - 1
@@ -134,22 +143,29 @@ class _PassRunner:
             self.record.client_ms.append(client_ms)
             self.record.server_ms.append(float(reply["server_timing"].get("total_ms", math.nan)))
             self.record.language.append(language)
+            self.record.indices.append(index)
+            self.record.tokens.append(int(reply.get("generated_tokens") or 0))
             self.on_frame()
         return language
 
-    async def run(self, clients: list) -> PassRecord:
+    async def warm_up(self, client) -> None:
         for i in range(self.config.warmup):
-            language = await self._send(clients[0], i, f"warmup-{self.mode}", measured=False)
+            language = await self._send(client, i, f"warmup-{self.mode}", measured=False)
             if language is not None:
                 self.record.warmup_frames += 1
                 self.record.warmup_language += int(language)
-        self._start = time.perf_counter()
-        if self.config.open_loop:
-            await self._open_loop(clients)
+
+    async def run_round(self, clients: list, round_index: int) -> None:
+        c = self.config
+        if c.frames is not None:
+            self._limit = math.ceil(c.frames * (round_index + 1) / c.rounds)
+        self._round_start = time.perf_counter()
+        if c.open_loop:
+            await self._open_loop(clients, round_index)
         else:
             await asyncio.gather(*(self._session(client, s) for s, client in enumerate(clients)))
-        self.record.elapsed_s = time.perf_counter() - self._start
-        return self.record
+        self.record.elapsed_s += time.perf_counter() - self._round_start
+        self.record.session_rates = [n / t for n, t in self._session_time.values() if n and t > 0]
 
     async def _session(self, client, session: int) -> None:
         done, started = 0, time.perf_counter()
@@ -161,65 +177,82 @@ class _PassRunner:
             if period:
                 next_at = max(next_at + period, time.perf_counter())  # late: send now, no catch-up burst
                 await asyncio.sleep(max(0.0, next_at - time.perf_counter()))
-        if done:
-            self.record.session_rates.append(done / (time.perf_counter() - started))
+        total = self._session_time.setdefault(session, [0, 0.0])
+        total[0] += done
+        total[1] += time.perf_counter() - started
 
-    async def _open_loop(self, clients: list) -> None:
-        c = self.config
-        arrivals = poisson_arrivals(c.rate, seed=c.seed, duration_s=c.duration_s, max_arrivals=c.frames)
+    def _round_arrivals(self, round_index: int) -> list[tuple[int, float]]:
+        """(frame index, offset from the round's start in s) of this round's share of the Poisson schedule."""
+        c, times = self.config, self._arrivals
+        if c.frames is not None:  # split by count
+            lo, hi = (math.ceil(len(times) * k / c.rounds) for k in (round_index, round_index + 1))
+        else:  # split by time
+            lo, hi = (int(np.searchsorted(times, c.duration_s * k / c.rounds)) for k in (round_index, round_index + 1))
+        origin = c.duration_s * round_index / c.rounds if c.frames is None else (times[lo - 1] if lo else 0.0)
+        return [(i, float(times[i] - origin)) for i in range(lo, hi)]
+
+    async def _open_loop(self, clients: list, round_index: int) -> None:
         pool: asyncio.Queue = asyncio.Queue()
         for client in clients:
             pool.put_nowait(client)
 
         async def arrival(index: int, at_s: float) -> None:
-            await asyncio.sleep(max(0.0, self._start + at_s - time.perf_counter()))
+            await asyncio.sleep(max(0.0, self._round_start + at_s - time.perf_counter()))
             client = await pool.get()  # waits while max_concurrency frames are in flight
             try:
                 await self._send(client, index, f"loadtest-open-{index % len(clients)}")
             finally:
                 pool.put_nowait(client)
 
-        self._issued = len(arrivals)
-        await asyncio.gather(*(arrival(i, float(t)) for i, t in enumerate(arrivals)))
+        await asyncio.gather(*(arrival(i, t) for i, t in self._round_arrivals(round_index)))
 
 
 async def run_loadtest(
     config: LoadtestConfig, frames: list[LoadFrame], on_frame: Callable[[str], None] | None = None
 ) -> dict:
-    """All passes → the report dict (see `bluevla loadtest --help` for its fields)."""
+    """All passes → the report dict (see `bluevla loadtest --help` for its fields).
+
+    The passes are interleaved in `config.rounds` rounds (gate, language, direct, gate, ...), each round sending
+    its share of every pass's frames, so that drift in background load affects the three passes alike."""
     config.check()
     if not frames:
         raise ValueError("no frames to send")
     on_frame = on_frame or (lambda mode: None)
-    passes, samples, server_counts = {}, {}, {}
-    info: dict = {}
+    n_clients = config.max_concurrency if config.open_loop else config.sessions
+    runners = {mode: _PassRunner(config, frames, mode, lambda m=mode: on_frame(m)) for mode in config.modes}
+    clients: dict[str, list] = {}
+    server_counts: dict[str, dict[str, float]] = {}
     async with httpx.AsyncClient(base_url=http_base(config.url), timeout=10.0, trust_env=False) as ops:
-        for mode in config.modes:
-            n_clients = config.max_concurrency if config.open_loop else config.sessions
-            clients = [await open_client(config) for _ in range(n_clients)]
-            info = info or clients[0].metadata
-            try:
-                before = await scrape_frame_counts(ops)
-                record = await _PassRunner(config, frames, mode, lambda m=mode: on_frame(m)).run(clients)
-                after = await scrape_frame_counts(ops)
-            finally:
-                for client in clients:
+        try:
+            for mode in config.modes:
+                clients[mode] = [await open_client(config) for _ in range(n_clients)]
+            for round_index in range(config.rounds):
+                for mode, runner in runners.items():
+                    before = await scrape_frame_counts(ops)
+                    if round_index == 0:
+                        await runner.warm_up(clients[mode][0])
+                    await runner.run_round(clients[mode], round_index)
+                    after = await scrape_frame_counts(ops)
+                    if before or after:
+                        counts = server_counts.setdefault(mode, {"frames": 0.0, "language_frames": 0.0})
+                        counts["frames"] += sum(after.values()) - sum(before.values())
+                        counts["language_frames"] += after.get("language", 0.0) - before.get("language", 0.0)
+        finally:
+            for pool in clients.values():
+                for client in pool:
                     await client.close()
-            passes[mode] = record.summary()
-            samples[mode] = {"client_ms": record.client_ms, "server_ms": record.server_ms, "language": record.language}
-            if before or after:
-                server_counts[mode] = {
-                    "frames": sum(after.values()) - sum(before.values()),
-                    "language_frames": after.get("language", 0.0) - before.get("language", 0.0),
-                }
+    passes = {mode: runner.record.summary() for mode, runner in runners.items()}
     report = {
         "config": {**asdict(config), "modes": list(config.modes)},
-        "server": info,
+        "server": clients[config.modes[0]][0].metadata if config.modes else {},
         "frames_source": None,  # set by the caller
         "passes": passes,
         "server_frames": server_counts,  # /metrics deltas per pass (warm-up frames included)
-        "samples": samples,
+        "samples": {mode: {"client_ms": r.record.client_ms, "server_ms": r.record.server_ms,
+                           "language": r.record.language, "indices": r.record.indices,
+                           "generated_tokens": r.record.tokens} for mode, r in runners.items()},
     }
     if all(m in passes for m in MODES):
         report.update(compare_passes(passes))
+        report["paired_ideal_speedup"] = paired_ideal_speedup(report["samples"])
     return report

@@ -10,7 +10,8 @@ Report per pass mean/p50/p90/p99 latency (client side and the server's own serve
 throughput, language-activation ratio and errors; then speedup = mean latency(language) / mean latency(gate)
 next to the ideal speedup 1 / (rho + (1 - rho) * T_direct / T_language) from the per-mode means at the gate
 pass's activation ratio rho. Closed loop: --sessions N [--fps F]. Open loop: --rate R [--max-concurrency C].
-Bounded by --frames N or --duration S per pass (default --frames 30)."""
+Bounded by --frames N or --duration S per pass (default --frames 30). The passes are interleaved in --rounds
+rounds (gate, language, direct, gate, ...) so that a change in background load hits all three alike."""
 
 
 def register(subparsers) -> None:
@@ -33,6 +34,9 @@ def register(subparsers) -> None:
     bound.add_argument("--frames", type=int, help="measured frames per pass (default 30)")
     bound.add_argument("--duration", type=float, help="measured seconds per pass")
     load.add_argument("--warmup", type=int, default=2, help="frames per pass not measured (default 2)")
+    load.add_argument("--rounds", type=int, default=10,
+                      help="interleave the passes in this many rounds so load drift hits all three alike; "
+                           "1 runs them one after another (default 10)")
     load.add_argument("--timeout", type=float, default=60.0, help="seconds per reply before it counts as an error")
     load.add_argument("--ready-timeout", type=float, default=120.0, help="seconds to wait for /readyz")
     load.add_argument("--seed", type=int, default=0, help="frames and Poisson schedule seed")
@@ -61,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
     config = LoadtestConfig(
         url=args.url, protocol=args.protocol, fmt=args.fmt, sessions=args.sessions, fps=args.fps, rate=args.rate,
         max_concurrency=args.max_concurrency, frames=frames_bound, duration_s=args.duration, warmup=args.warmup,
+        rounds=args.rounds,
         timeout_s=args.timeout, ready_timeout_s=args.ready_timeout, seed=args.seed,
     )
     config.check()

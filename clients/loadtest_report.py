@@ -23,13 +23,18 @@ def format_table(report: dict) -> str:
         lines.append(
             f"{mode:<9}{p['frames']:>7}{p['errors']:>7}{ratio:>10}{p['fps']:>7.2f}{p['throughput']:>8.2f}"
             f"{_ms(lat['mean']):>9}{_ms(lat['p50']):>9}{_ms(lat['p90']):>9}{_ms(lat['p99']):>9}"
-            f"{_ms(srv['mean']):>10}{_ms(srv['p50']):>9}{_ms(srv['p99']):>9}{_ms(p['overhead_ms']['mean']):>7}")
-    lines.append("(latency in ms, client side send→reply; srv = the reply's server_timing total_ms; ovh = mean client − server)")
+            f"{_ms(srv['mean']):>10}{_ms(srv['p50']):>9}{_ms(srv['p99']):>9}{_ms(p['overhead_ms']['mean']):>7}"
+            f"{_ms(p.get('tokens_per_language_frame')):>9}")
+    lines.append("(latency in ms, client side send→reply; srv = the reply's server_timing total_ms; ovh = mean client − server;"
+                 " tok/lang = generated tokens per language frame)")
     if report.get("speedup") is not None:
         rho = report["passes"]["gate"]["activation_ratio"]
         lines.append(f"speedup (mean language / mean gate): {report['speedup']:.2f}x   "
                      f"ideal at rho={rho:.3f}: {report['ideal_speedup']:.2f}x   "
                      f"server-side: {report['server_speedup']:.2f}x (ideal {report['server_ideal_speedup']:.2f}x)")
+        if report.get("paired_ideal_speedup") is not None:
+            lines.append(f"ideal frame by frame (each frame's own language and direct cost): "
+                         f"{report['paired_ideal_speedup']:.2f}x")
     for mode, counts in report.get("server_frames", {}).items():
         p = report["passes"][mode]
         lines.append(f"server /metrics, {mode} pass: {counts['frames']:.0f} frames ({counts['language_frames']:.0f} language)"

@@ -64,6 +64,8 @@ class PassRecord:
     client_ms: list[float] = field(default_factory=list)  # send → reply, per successful frame
     server_ms: list[float] = field(default_factory=list)  # the reply's server_timing["total"]
     language: list[bool] = field(default_factory=list)  # which branch the server ran, per frame
+    indices: list[int] = field(default_factory=list)  # workload frame index, per frame (the same in every pass)
+    tokens: list[int] = field(default_factory=list)  # generated tokens, per frame
     session_rates: list[float] = field(default_factory=list)  # frames/s achieved per closed-loop session
     errors: dict[str, int] = field(default_factory=dict)  # kind → count
     elapsed_s: float = 0.0  # measured phase wall time
@@ -88,6 +90,9 @@ class PassRecord:
             "activation_ratio": language_frames / frames if frames else None,
             "frames": frames,
             "language_frames": language_frames,
+            "tokens_per_language_frame": (
+                float(np.mean([t for t, lang in zip(self.tokens, self.language) if lang]))
+                if language_frames and len(self.tokens) == frames else None),
             "errors": int(sum(self.errors.values())),
             "errors_by_kind": dict(self.errors),
             "elapsed_s": self.elapsed_s,
@@ -109,3 +114,20 @@ def compare_passes(passes: dict[str, dict]) -> dict[str, float | None]:
         out[f"{prefix}speedup"] = t_lang / t_gate if ok else None
         out[f"{prefix}ideal_speedup"] = ideal_speedup(rho, t_direct, t_lang) if ok else None
     return out
+
+
+def paired_ideal_speedup(samples: dict[str, dict], key: str = "client_ms") -> float | None:
+    """The ideal speedup frame by frame: the gate pass's branch choice per workload frame index, priced at that
+    same frame's cost in the language and direct passes. Unlike `ideal_speedup` it does not assume that the frames
+    the gate sends to language cost the average language frame (a frame's text length is its own)."""
+    try:
+        by_index = {m: dict(zip(samples[m]["indices"], samples[m][key])) for m in ("language", "direct")}
+        gate = dict(zip(samples["gate"]["indices"], samples["gate"]["language"]))
+    except KeyError:
+        return None
+    common = [i for i in gate if i in by_index["language"] and i in by_index["direct"]]
+    if not common:
+        return None
+    lang = np.array([by_index["language"][i] for i in common])
+    gated = np.array([by_index["language"][i] if gate[i] else by_index["direct"][i] for i in common])
+    return float(lang.mean() / gated.mean()) if gated.mean() > 0 else None

@@ -12,6 +12,7 @@ import pytest
 from clients.loadtest import LoadtestConfig, run_loadtest
 from clients.loadtest_frames import LoadFrame, frames_from_dir, synthetic_frames
 from clients.loadtest_report import format_table
+from clients.loadtest_stats import poisson_arrivals
 from clients.protocol import encode_png
 from service.cli import main
 from standin_server import LANGUAGE_SPEED, SLOW, StandIn
@@ -72,8 +73,16 @@ def test_open_loop_over_websocket_is_bounded(stand_in, monkeypatch):
     assert "speedup" not in report  # one pass only: nothing to compare
 
 
+def test_open_loop_duration_split_over_rounds_sends_the_whole_schedule(stand_in):
+    config = LoadtestConfig(url=stand_in.url, rate=20.0, max_concurrency=2, duration_s=0.6, warmup=0, rounds=3,
+                            modes=("direct",))
+    report = asyncio.run(run_loadtest(config, frames_with_speeds([1.0])))
+    expected = len(poisson_arrivals(20.0, seed=0, duration_s=0.6))
+    assert report["passes"]["direct"]["frames"] == expected == report["server_frames"]["direct"]["frames"]
+
+
 def test_duration_bound_and_timeouts_count_as_errors(stand_in):
-    config = LoadtestConfig(url=stand_in.url, duration_s=1.0, warmup=0, timeout_s=0.3, modes=("direct",))
+    config = LoadtestConfig(url=stand_in.url, duration_s=1.0, warmup=0, timeout_s=0.3, rounds=1, modes=("direct",))
     report = asyncio.run(run_loadtest(config, frames_with_speeds([1.0, SLOW])))
     direct = report["passes"]["direct"]
     assert direct["errors"] >= 1 and direct["errors_by_kind"] == {"timeout": direct["errors"]}

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.loadtest_stats import PassRecord, compare_passes, ideal_speedup, latency_summary, poisson_arrivals
+from clients.loadtest_stats import (
+    PassRecord,
+    compare_passes,
+    ideal_speedup,
+    latency_summary,
+    paired_ideal_speedup,
+    poisson_arrivals,
+)
 
 
 def test_latency_summary_percentiles_interpolate_linearly():
@@ -72,3 +79,24 @@ def test_poisson_schedule_is_bounded_seeded_and_at_the_rate():
         poisson_arrivals(5.0, seed=0)
     with pytest.raises(ValueError, match="--rate"):
         poisson_arrivals(0.0, seed=0, max_arrivals=3)
+
+
+def test_paired_ideal_prices_each_frame_at_its_own_cost():
+    # frame 0 has a long text (1000 ms), frames 1-3 short ones (200 ms); direct costs 100 ms everywhere.
+    # The gate sends only frame 0 to language: T_gate = (1000 + 300) / 4 = 325, T_language = 1600 / 4 = 400.
+    samples = {
+        "gate": {"indices": [0, 1, 2, 3], "language": [True, False, False, False], "client_ms": [1000, 100, 100, 100]},
+        "language": {"indices": [3, 2, 1, 0], "language": [True] * 4, "client_ms": [200, 200, 200, 1000]},
+        "direct": {"indices": [0, 1, 2, 3], "language": [False] * 4, "client_ms": [100] * 4},
+    }
+    assert paired_ideal_speedup(samples) == pytest.approx(400 / 325)
+    # the mean-based formula assumes frame 0 costs the average language frame: 1 / (0.25 + 0.75 · 100/400)
+    assert ideal_speedup(0.25, 100, 400) == pytest.approx(1 / 0.4375)
+    assert paired_ideal_speedup({"gate": samples["gate"]}) is None
+
+
+def test_tokens_per_language_frame():
+    r = PassRecord("gate", client_ms=[1.0, 2.0, 3.0], server_ms=[1.0, 2.0, 3.0], language=[True, False, True],
+                   tokens=[10, 0, 30])
+    r.elapsed_s = 1.0
+    assert r.summary()["tokens_per_language_frame"] == pytest.approx(20.0)
