@@ -13,7 +13,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[sim,test]'
+	# ray: Ray Serve for deploy/ray_serve.py and its test (~80 MB, about a minute more)
+	$(BIN)/pip install -q -e '.[sim,test,ray]'
 	# openpi's own client (declares numpy<2 but works with numpy 2): for the protocol tests.
 	$(BIN)/pip install -q --no-deps openpi-client==0.1.2
 	touch $(STAMP)

@@ -1,0 +1,57 @@
+# bluevla on GPU: the SimLingo-1B backbone and a trained gate from a volume, one GPU per pod.
+#   kubectl apply -f deploy/k8s/deployment-gpu.yaml   (the Service of service.yaml selects these pods too)
+# Needs the NVIDIA device plugin; the image from deploy/Dockerfile with a CUDA base (README, "Container").
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: bluevla-gpu
+  labels: {app.kubernetes.io/name: bluevla, app.kubernetes.io/component: gpu}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: bluevla, app.kubernetes.io/component: gpu}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: bluevla, app.kubernetes.io/component: gpu}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8000"
+        prometheus.io/path: /metrics
+    spec:
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}
+      terminationGracePeriodSeconds: 30
+      tolerations:
+        - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
+      containers:
+        - name: bluevla
+          image: bluevla:cuda
+          env:
+            - {name: BLUEVLA_HOST, value: "0.0.0.0"}
+            - {name: BLUEVLA_PORT, value: "8000"}
+            - {name: BLUEVLA_BACKBONE, value: /models/simlingo-1b}
+            - {name: BLUEVLA_GATE, value: /models/gate.onnx}
+          ports:
+            - {name: http, containerPort: 8000, protocol: TCP}
+          startupProbe:  # loading a 1B backbone takes longer: up to 10 min
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 5
+            failureThreshold: 120
+          livenessProbe:
+            httpGet: {path: /healthz, port: http}
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          readinessProbe:
+            httpGet: {path: /readyz, port: http}
+            periodSeconds: 2
+            timeoutSeconds: 3
+            failureThreshold: 2
+          resources:
+            requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: 1}
+            limits: {memory: 24Gi, nvidia.com/gpu: 1}
+          securityContext: {allowPrivilegeEscalation: false}
+          volumeMounts:
+            - {name: models, mountPath: /models, readOnly: true}
+      volumes:
+        - name: models
+          persistentVolumeClaim: {claimName: bluevla-models, readOnly: true}
