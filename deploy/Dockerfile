@@ -46,7 +46,9 @@ COPY --from=build /opt/bluevla /opt/bluevla
 COPY deploy /app/deploy
 # Settings come from BLUEVLA_* variables (service/settings.py); flags given to `docker run IMAGE --flag` win.
 # /models: backbone directories and gate files, mounted read-only. /data: feature recordings (BLUEVLA_RECORD).
+# PYTHONPATH: `deploy.ray_serve` imports from any process here (Ray workers, `serve deploy` on a cluster).
 ENV PATH=/opt/bluevla/bin:$PATH \
+    PYTHONPATH=/app \
     PYTHONUNBUFFERED=1 \
     HF_HUB_OFFLINE=1 \
     BLUEVLA_HOST=0.0.0.0 \
