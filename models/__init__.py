@@ -30,7 +30,7 @@ def load_policy(
     import torch
 
     from .backbone import load_backbone
-    from .default_gate import build_default_gate, calibration_hidden_states
+    from .default_gate import default_gate
     from .gate import load_onnx_gate
     from .policy import Policy
 
@@ -43,8 +43,7 @@ def load_policy(
             if calibration_frames is None:
                 n_params = sum(p.numel() for p in model.parameters())
                 calibration_frames = 16 if n_params < 200e6 else 3
-            hidden = calibration_hidden_states(model, calibration_frames)
-            gate_obj = build_default_gate(hidden, seed=seed)
+            gate_obj = default_gate(model, seed=seed, calibration_frames=calibration_frames)
             if threshold is not None:
                 gate_obj.threshold = float(threshold)
     else:

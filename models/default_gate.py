@@ -8,6 +8,7 @@ with `bluevla gate calibrate`; train a real one with `bluevla gate train`.
 from __future__ import annotations
 
 import hashlib
+import os
 import tempfile
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from .gate_export import GateMLP, export_gate
 
 TARGET_ACTIVATION = 0.20
 CALIBRATION_SEED = 1234
+CALIBRATION_VERSION = 1  # bump when the calibration recipe changes: old cache entries are then ignored
 
 
 def default_gate_module(hidden_size: int, seed: int = 0) -> GateMLP:
@@ -66,3 +68,39 @@ def build_default_gate(hidden: np.ndarray, *, seed: int = 0, cache_dir: str | Pa
     out = directory / "default_gate.onnx"
     export_gate(module, out, threshold=threshold, source=source, check_inputs=hidden, extra={"untrained": True})
     return load_onnx_gate(out)
+
+
+def cache_root() -> Path:
+    """Where built default gates are kept between starts: $BLUEVLA_CACHE_DIR, else ~/.cache/bluevla."""
+    return Path(os.environ.get("BLUEVLA_CACHE_DIR") or Path.home() / ".cache" / "bluevla")
+
+
+def backbone_fingerprint(model) -> str:
+    """Identifies a backbone's weights cheaply: config, tokenizer and a few tensors from each part."""
+    digest = hashlib.sha256(model.cfg.to_json().encode())
+    digest.update(model.tokenizer.to_str().encode())
+    for tensor in (model.action_queries, model.vlm.lm_head.weight[:4], model.path_head[0].weight,
+                   next(model.vlm.model.vision_tower.parameters()).flatten()[:4096]):
+        digest.update(tensor.detach().float().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def default_gate(model, *, seed: int = 0, calibration_frames: int = 16) -> OnnxGate:
+    """The default gate for `model`, from the cache when this backbone's was built before (calibration costs
+    one prefill per frame: seconds on `tiny`, minutes on `simlingo-1b`)."""
+    key = hashlib.sha256(
+        f"{backbone_fingerprint(model)}:{seed}:{calibration_frames}:{CALIBRATION_VERSION}".encode()
+    ).hexdigest()[:20]
+    directory = cache_root() / "default-gate" / key
+    cached = directory / "default_gate.onnx"
+    if cached.is_file():
+        try:
+            return load_onnx_gate(cached)
+        except ValueError:
+            pass  # a damaged entry is rebuilt below
+    hidden = calibration_hidden_states(model, calibration_frames)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        directory = Path(tempfile.mkdtemp(prefix="bluevla-gate-"))  # read-only home: no cache, still works
+    return build_default_gate(hidden, seed=seed, cache_dir=directory)
