@@ -141,7 +141,11 @@ class _PassRunner:
         language = bool(reply["language"])
         if measured:
             self.record.client_ms.append(client_ms)
-            self.record.server_ms.append(float(reply["server_timing"].get("total_ms", math.nan)))
+            timing = reply["server_timing"]
+            compute = float(timing.get("total_ms", math.nan))
+            self.record.server_ms.append(float(timing.get("request_ms", compute)))  # older servers: compute only
+            self.record.compute_ms.append(compute)
+            self.record.queue_ms.append(float(timing.get("queue_ms", math.nan)))
             self.record.language.append(language)
             self.record.indices.append(index)
             self.record.tokens.append(int(reply.get("generated_tokens") or 0))

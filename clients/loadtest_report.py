@@ -23,10 +23,12 @@ def format_table(report: dict) -> str:
         lines.append(
             f"{mode:<9}{p['frames']:>7}{p['errors']:>7}{ratio:>10}{p['fps']:>7.2f}{p['throughput']:>8.2f}"
             f"{_ms(lat['mean']):>9}{_ms(lat['p50']):>9}{_ms(lat['p90']):>9}{_ms(lat['p99']):>9}"
-            f"{_ms(srv['mean']):>10}{_ms(srv['p50']):>9}{_ms(srv['p99']):>9}{_ms(p['overhead_ms']['mean']):>7}"
+            f"{_ms(srv['mean']):>10}{_ms(srv['p50']):>9}{_ms(srv['p99']):>9}{_ms(p['queue_ms']['mean']):>7}"
+            f"{_ms(p['overhead_ms']['mean']):>7}"
             f"{_ms(p.get('tokens_per_language_frame')):>9}")
-    lines.append("(latency in ms, client side send→reply; srv = the reply's server_timing total_ms; ovh = mean client − server;"
-                 " tok/lang = generated tokens per language frame)")
+    lines.append("(ms; mean..p99: client side, send → reply; srv: the server's own time, receive → reply (server_timing"
+                 " request_ms); queue: mean wait for the worker, inside srv; ovh: mean client − srv, i.e. transport and"
+                 " (de)serialisation; tok/lang: generated tokens per language frame)")
     if report.get("speedup") is not None:
         rho = report["passes"]["gate"]["activation_ratio"]
         lines.append(f"speedup (mean language / mean gate): {report['speedup']:.2f}x   "

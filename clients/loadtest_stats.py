@@ -62,7 +62,9 @@ class PassRecord:
 
     mode: str
     client_ms: list[float] = field(default_factory=list)  # send → reply, per successful frame
-    server_ms: list[float] = field(default_factory=list)  # the reply's server_timing["total"]
+    server_ms: list[float] = field(default_factory=list)  # server_timing request_ms: server receive → reply
+    compute_ms: list[float] = field(default_factory=list)  # server_timing total_ms: the policy's own time
+    queue_ms: list[float] = field(default_factory=list)  # server_timing queue_ms: waiting for the worker
     language: list[bool] = field(default_factory=list)  # which branch the server ran, per frame
     indices: list[int] = field(default_factory=list)  # workload frame index, per frame (the same in every pass)
     tokens: list[int] = field(default_factory=list)  # generated tokens, per frame
@@ -83,7 +85,9 @@ class PassRecord:
         return {
             "latency_ms": latency_summary(self.client_ms),
             "server_latency_ms": latency_summary(self.server_ms),
-            "overhead_ms": latency_summary(overhead),
+            "overhead_ms": latency_summary(overhead),  # client − server: transport and (de)serialisation
+            "compute_ms": latency_summary(self.compute_ms),
+            "queue_ms": latency_summary(self.queue_ms),
             # closed loop: mean per-session frame rate; open loop: the same as throughput
             "fps": float(np.mean(self.session_rates)) if self.session_rates else throughput,
             "throughput": throughput,  # frames/s over all sessions

@@ -30,6 +30,12 @@ def takes_language(obs) -> bool:
     return obs.mode == "language" or (obs.mode == "gate" and obs.speed >= LANGUAGE_SPEED and obs.speed != SLOW)
 
 
+def timing(language: bool) -> dict:
+    """server_timing as the service sends it: the policy's total, the queue wait, the whole server time."""
+    total = 1000.0 * BRANCH_S["language" if language else "direct"]
+    return {"total_ms": total, "queue_ms": 0.25, "request_ms": total + 0.5}
+
+
 def reply_for(obs, binary: bool) -> dict:
     language = takes_language(obs)
     route = np.tile(np.array([[1.0, 0.0]], np.float32), (20, 1)).cumsum(axis=0)  # (20, 2)
@@ -37,7 +43,7 @@ def reply_for(obs, binary: bool) -> dict:
     reply = {"route": route if binary else route.tolist(), "speed_wps": wps if binary else wps.tolist(),
              "text": "ok" if language else "", "gate_prob": 0.9 if language else 0.1, "language": language,
              "branch": "language" if language else "direct", "mode": obs.mode,
-             "server_timing": {"total_ms": 1000.0 * BRANCH_S["language" if language else "direct"]}, "request_id": "x"}
+             "server_timing": timing(language), "request_id": "x"}
     if obs.frame is not None:
         reply["frame"] = obs.frame
     return reply

@@ -45,8 +45,10 @@ def test_closed_loop_passes_agree_with_server_and_ideal(stand_in):
         p = report["passes"][mode]
         assert counts["frames"] == p["frames"] + p["warmup_frames"]
         assert counts["language_frames"] == p["language_frames"] + p["warmup_language_frames"]
-    assert gate["server_latency_ms"]["mean"] == pytest.approx(0.25 * 40 + 0.75 * 10)
-    assert report["server_speedup"] == pytest.approx(report["server_ideal_speedup"])
+    assert gate["compute_ms"]["mean"] == pytest.approx(0.25 * 40 + 0.75 * 10)
+    assert gate["server_latency_ms"]["mean"] == pytest.approx(0.25 * 40 + 0.75 * 10 + 0.5)  # request_ms
+    assert gate["queue_ms"]["mean"] == pytest.approx(0.25)
+    assert report["server_speedup"] == pytest.approx(report["server_ideal_speedup"], rel=0.02)
     assert report["speedup"] == pytest.approx(report["ideal_speedup"], rel=0.3)  # client side: loopback noise
     assert gate["latency_ms"]["p50"] <= gate["latency_ms"]["p99"]
     assert gate["fps"] > 0 and len(report["samples"]["gate"]["client_ms"]) == 16
