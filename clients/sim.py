@@ -163,6 +163,8 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
         "activation_ratio": language / len(steps_all) if steps_all else 0.0,
         "client_latency_ms": latency_summary([st.client_ms for st in steps_all]),
         "server_latency_ms": latency_summary([st.server_ms for st in steps_all if np.isfinite(st.server_ms)]),
+        "server_request_ms": latency_summary(
+            [st.server_request_ms for st in steps_all if np.isfinite(st.server_request_ms)]),
         "driving_score": document["driving score"], "success_rate": document["success rate"],
         "routes": summaries,
     }

@@ -49,7 +49,8 @@ class StepLog:
     language: bool
     text: str
     client_ms: float  # request → reply, as the client measures it
-    server_ms: float  # the server's own total
+    server_ms: float  # the policy's compute, server side (server_timing total_ms)
+    server_request_ms: float  # the server's whole time for the request, queue included (request_ms)
     completion: float  # route completion so far, %
 
 
@@ -166,6 +167,7 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
                       float(control.throttle), bool(control.brake), tps.round(3).tolist(),
                       float(reply["gate_prob"]), bool(reply["language"]), str(reply.get("text") or ""), client_ms,
                       float(reply.get("server_timing", {}).get("total_ms", float("nan"))),
+                      float(reply.get("server_timing", {}).get("request_ms", float("nan"))),
                       monitor.progress.completion)
         out.steps.append(log)
         if video:

@@ -3,7 +3,7 @@
 | highway-env event | leaderboard record |
 | --- | --- |
 | ego `crashed` (highway-env then ends the episode) | `collisions_vehicle` (or `collisions_layout` when the other party is a static object), message with the location; status `Failed - Collision` (CARLA would keep driving; highway-env cannot) |
-| off the road, or on a lane of a road the route does not use (more than 1 m from the route's centre line) | distance summed into `outside_route_lanes` (penalty 1 − percent/100) |
+| off the road, or on a lane of a road the route does not use (more than 1 m from the route's centre line) | the route progress made meanwhile, as a percentage of the route completed, in `outside_route_lanes` (penalty 1 − percent/100), as the leaderboard's `OutsideRouteLanesTest` counts it |
 | more than `route_deviation_m` (30 m, the leaderboard's `InRouteTest`) from the route | `route_dev`, status `Failed - Agent deviated from the route` |
 | slower than 0.1 m/s for `blocked_s` (10 s; CARLA's 180 s outlasts these short routes) | `vehicle_blocked`, status `Failed - Agent got blocked` |
 | the route's time limit, or `--max-steps`, reached first | `route_timeout` ("Route timeout."), status `Failed - Agent timed out` |
@@ -56,11 +56,10 @@ class RouteMonitor:
     time_limit_s: float
     rules: Rules = field(default_factory=Rules)
     infractions: dict[str, list[str]] = field(default_factory=dict)
-    outside_m: float = 0.0
+    outside_m: float = 0.0  # route metres progressed while outside the route lanes
     status: str | None = None
     end_reason: str | None = None
     progress: RouteProgress = field(init=False)
-    _last_xy: np.ndarray | None = None
     _slow_since: float | None = None
 
     def __post_init__(self) -> None:
@@ -68,7 +67,6 @@ class RouteMonitor:
 
     def start(self, xy: np.ndarray) -> None:
         self.progress.update(xy)
-        self._last_xy = np.asarray(xy, dtype=np.float64).copy()
 
     def _add(self, kind: str, message: str) -> None:
         self.infractions.setdefault(kind, []).append(message)
@@ -76,16 +74,16 @@ class RouteMonitor:
     def update(self, s: EgoSample) -> str | None:
         """Account one step; returns the final status when this step ends the route."""
         xy = np.asarray(s.xy, dtype=np.float64)
+        reached = self.progress.best_station
         self.progress.update(xy)
-        moved = 0.0 if self._last_xy is None else float(np.linalg.norm(xy - self._last_xy))
-        self._last_xy = xy.copy()
+        progressed = self.progress.best_station - reached  # route metres gained this step
         near = self.progress.distance
         # The route line is a lane centre line (joined straight where highway-env's lanes do not meet), so
         # being within `centre_m` of it is in a route lane whatever highway-env's own lane test says.
         on_route_lane = near < self.rules.centre_m or (
             s.on_road and (s.edge in self.route.edges or near < self.rules.on_route_m))
-        if not on_route_lane:
-            self.outside_m += moved
+        if not on_route_lane:  # as the leaderboard counts it: route progress made while outside the route lanes
+            self.outside_m += progressed
         where = location(xy[0], xy[1])
         if s.crashed:
             kind, type_name, other_id = s.collided_with or ("vehicle", "vehicle.unknown", -1)
@@ -124,5 +122,4 @@ class RouteMonitor:
 
     @property
     def outside_percent(self) -> float:
-        driven = max(self.progress.best_station, 1e-9)
-        return min(100.0 * self.outside_m / driven, 100.0)
+        return 100.0 * self.outside_m / max(self.progress.best_station, 1e-9)

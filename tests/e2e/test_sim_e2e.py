@@ -68,7 +68,7 @@ def _bluevla(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 def test_sim_episodes_through_the_service_are_scored_and_recorded(served, tmp_path):
     base, record_dir, proc = served
     shared_manifest = tmp_path / "manifest.json"
-    http_out, ws_out = tmp_path / "direct_s0", tmp_path / "gate_s0"
+    http_out, ws_out = tmp_path / "direct_s0", tmp_path / "ws_direct_s0"
     done = _bluevla("sim", "--url", base, "--scenario", "intersection", "--episodes", "1", "--seed", "0",
                     "--mode", "direct", "--max-steps", str(STEPS), "--record", "--out", str(http_out),
                     "--manifest", str(shared_manifest), "--video", str(tmp_path / "ep.gif"), "--no-progress")
@@ -81,10 +81,12 @@ def test_sim_episodes_through_the_service_are_scored_and_recorded(served, tmp_pa
     record = results["_checkpoint"]["records"][0]
     assert record["route_id"] == "RouteScenario_intersection_0"
     assert record["meta"]["steps"] == STEPS and record["meta"]["mode"] == "direct"
-    assert record["status"].startswith(("Completed", "Failed"))  # three steps rarely finish a route
+    # 0.6 s of a 70 m route: the step bound ends it (no crash, deviation or block can happen that early)
+    assert (record["status"], record["meta"]["end_reason"]) == ("Failed - Agent timed out", "max_steps")
+    assert record["infractions"]["route_timeout"] == ["Route timeout."] and 0 <= record["scores"]["score_route"] < 20
     steps = [json.loads(line) for line in (http_out / "steps.jsonl").read_text().splitlines()]
     assert [s["frame"] for s in steps] == list(range(STEPS))
-    assert all(s["language"] is False and s["server_ms"] > 0 for s in steps)  # forced direct, timed by the server
+    assert all(s["language"] is False and 0 < s["server_ms"] <= s["server_request_ms"] <= s["client_ms"] for s in steps)
     assert steps[0]["target_points"][0][0] > 0  # the route lies ahead at the start
     assert (tmp_path / "ep.gif").stat().st_size > 1000
     summary = json.loads((http_out / "summary.json").read_text())
@@ -103,7 +105,10 @@ def test_sim_episodes_through_the_service_are_scored_and_recorded(served, tmp_pa
     files = {Path(f["path"]).parent.name: f for f in report["files"]}
     assert files["direct_s0"]["n_routes"] == 1
     assert files["direct_s0"]["driving_score_present"] == pytest.approx(results["driving score"])
-    assert all(check["match"] for f in report["files"] for check in f["checks"])  # totals the files record agree
+    # each file lacks the other's route: reported as missing, and its own totals agree over the routes present
+    assert files["direct_s0"]["missing_routes"] == ["RouteScenario_highway_0"]
+    assert files["ws_direct_s0"]["missing_routes"] == ["RouteScenario_intersection_0"]
+    assert all(c["match"] for f in report["files"] for c in f["checks"] if c["field"] == "eval num")
 
     # features: the server writes its buffered rows when it stops
     proc.send_signal(signal.SIGTERM)

@@ -116,8 +116,13 @@ def test_monitor_maps_highway_env_events_to_leaderboard_outcomes():
     m.update(_sample(1.0, 10.0, y=-4.0, on_road=False))  # off the road for the first step
     assert [m.update(_sample(t, x)) for t, x in ((2.0, 40.0), (3.0, 70.0), (4.0, 99.0))] == [None, None,
                                                                                            STATUS_COMPLETED]
-    assert "outside_route_lanes" in m.infractions and m.outside_percent == pytest.approx(100 * np.hypot(10, 4) / 99,
-                                                                                         rel=1e-3)
+    assert "outside_route_lanes" in m.infractions  # the first 10 route metres of 99 were made off the road
+    assert m.outside_percent == pytest.approx(100 * 10 / 99, rel=1e-3)
+    m = RouteMonitor(_straight_route(), time_limit_s=30.0)
+    m.start(np.zeros(2))
+    m.update(_sample(1.0, 2.0, y=-6.0, on_road=False))  # wandering off-road without progress costs nothing here
+    m.update(_sample(2.0, 1.0, y=-9.0, on_road=False))
+    assert m.outside_m == pytest.approx(2.0)
 
     m = RouteMonitor(_straight_route(), time_limit_s=30.0, rules=Rules(route_deviation_m=30.0))
     m.start(np.zeros(2))
