@@ -32,6 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--manifest", type=Path, metavar="PATH",
                    help="also add this run to a shared manifest (created if missing)")
     p.add_argument("--timeout", dest="timeout_s", type=float, default=120.0, help="seconds per reply [120]")
+    p.add_argument("--ready-timeout", dest="ready_timeout_s", type=float, default=300.0,
+                   help="seconds to wait for the service's /readyz [300]")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.set_defaults(func=sim)
 
@@ -45,7 +47,8 @@ def sim(args: argparse.Namespace) -> int:
     settings = SimSettings(
         url=args.url, scenario=args.scenario, out=args.out, episodes=args.episodes, seed=args.seed, mode=args.mode,
         max_steps=args.max_steps, record=args.record, video=args.video, protocol=args.protocol,
-        first_episode=args.first_episode, manifest=args.manifest, timeout_s=args.timeout_s)
+        first_episode=args.first_episode, manifest=args.manifest, timeout_s=args.timeout_s,
+        ready_timeout_s=args.ready_timeout_s)
     try:
         summary = run(settings, progress=args.progress)
     except RuntimeError as exc:  # the sim extra is missing

@@ -111,3 +111,15 @@ def test_a_failing_service_ends_the_route_as_agent_crashed():
         env.close()
     assert out.result.status == "Failed - Agent crashed" and "service went away" in out.error
     assert out.result.record()["scores"]["score_route"] == 0.0
+
+
+def test_cli_names_the_bad_flag_and_the_missing_service(tmp_path, capsys):
+    from service.cli import main
+
+    assert main(["sim", "--out", str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes: must be >= 1" in capsys.readouterr().err
+    assert main(["sim", "--out", str(tmp_path), "--video", str(tmp_path / "a.avi")]) == 2
+    assert "--video" in capsys.readouterr().err
+    assert main(["sim", "--url", "http://127.0.0.1:1", "--out", str(tmp_path), "--ready-timeout", "0.3"]) == 1
+    assert "not ready" in capsys.readouterr().err
+    assert not (tmp_path / "results.json").exists()
