@@ -49,6 +49,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import sys
+    from pathlib import Path
 
     from tqdm import tqdm
 
@@ -69,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout, ready_timeout_s=args.ready_timeout, seed=args.seed,
     )
     config.check()
+    if args.frames_dir and not Path(args.frames_dir).is_dir():  # before waiting on the server
+        raise FileNotFoundError(f"--frames-dir: {args.frames_dir} is not a directory")
     try:
         wait_for_ready(args.url, args.ready_timeout)
     except ServerUnavailable as exc:

@@ -117,7 +117,10 @@ def test_cli_json_and_plot(stand_in, tmp_path, capsys):
 def test_cli_user_errors_exit_2(capsys):
     assert main(["loadtest", "--url", "http://127.0.0.1:1", "--rate", "5", "--sessions", "2"]) == 2
     assert "--rate" in capsys.readouterr().err
-    assert main(["loadtest", "--url", "http://127.0.0.1:1", "--frames-dir", "/nonexistent", "--ready-timeout", "0.1"]) == 2
+    assert main(["loadtest", "--url", "http://127.0.0.1:1", "--frames-dir", "/nonexistent"]) == 2
+    assert "--frames-dir: /nonexistent" in capsys.readouterr().err
+    assert main(["loadtest", "--url", "http://127.0.0.1:1", "--ready-timeout", "0.2"]) == 2
+    assert "--url" in capsys.readouterr().err
 
 
 def test_frames_from_dir(tmp_path):
