@@ -27,14 +27,12 @@ def load_policy(
     With `gate_kind="mlp"` and no `gate`, the embedded default gate is built: untrained, its threshold
     calibrated so about 20% of synthetic road frames take language (unless `threshold` is given).
     """
-    import torch
 
     from .backbone import load_backbone
     from .default_gate import default_gate
     from .gate import load_onnx_gate
     from .policy import Policy
 
-    torch.set_grad_enabled(False)
     model = load_backbone(backbone, seed=seed)
     if gate_kind == "mlp":
         if gate is not None:

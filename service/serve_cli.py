@@ -49,8 +49,12 @@ def serve(args: argparse.Namespace) -> int:
         settings = settings_from_args(args)
     except ValidationError as exc:
         first = exc.errors()[0]
-        name = str(first["loc"][0]) if first["loc"] else "settings"
-        raise ValueError(f"--{name.replace('_', '-')} / BLUEVLA_{name.upper()}: {first['msg']}") from None
+        message = first["msg"].removeprefix("Value error, ")
+        if first["loc"]:
+            name = str(first["loc"][0])
+        else:  # a check across fields names its field first: "threshold: …"
+            name, _, message = message.partition(": ")
+        raise ValueError(f"--{name.replace('_', '-')} / BLUEVLA_{name.upper()}: {message}") from None
     if settings.gate is not None and not Path(settings.gate).is_file():
         raise FileNotFoundError(f"--gate: no such file: {settings.gate}")
     if settings.gate is not None and settings.gate_kind != "mlp":

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -17,7 +17,7 @@ class Settings(BaseSettings):
     # the policy (passed to models.load_policy)
     backbone: str = "tiny"  # preset name (tiny | simlingo-1b) or a saved backbone directory
     gate: str | None = None  # gate .onnx file; None: the backbone's default gate
-    threshold: float | None = Field(None, ge=0.0, le=1.0)  # language iff p >= threshold; None: the gate's own
+    threshold: float | None = None  # mlp/random: language iff p >= threshold; kinematic kinds: the feature threshold (their units)
     gate_kind: str = "mlp"  # mlp | random | speed | acceleration | steering | always | never
     seed: int = 0  # seed for presets built from a config (tiny) and for the random gate
 
@@ -36,6 +36,15 @@ class Settings(BaseSettings):
     # feature recording (models.features.FeatureRecorder)
     record: Path | None = None  # directory for recorded gate features; None: off
     record_mode: Literal["all", "opt-in"] = "all"  # all frames, or only frames whose observation says record: true
+
+
+    @model_validator(mode="after")
+    def _threshold_fits_the_gate_kind(self) -> "Settings":
+        """A probability for mlp/random gates; kinematic gates take it in their feature's units (m/s, m/s², …)."""
+        t = self.threshold
+        if t is not None and self.gate_kind in ("mlp", "random") and not 0.0 <= t <= 1.0:
+            raise ValueError(f"threshold: must be in [0, 1] for gate kind {self.gate_kind!r}, got {t}")
+        return self
 
 
 def settings_from_args(args: Any) -> Settings:

@@ -193,19 +193,19 @@ class InferenceWorker:
                 continue
             job.started = time.monotonic()
             self.metrics.running.inc()
+            decision, error = None, None
             try:
                 decision = self._infer(job)
             except Cancelled as exc:
-                job._resolve(error=exc)
+                error = exc
             except ValueError as exc:
-                job._resolve(error=input_error(exc))
+                error = input_error(exc)
             except Exception as exc:  # noqa: BLE001 - one bad frame must not kill the worker
                 log.exception("inference failed for request %s", job.request_id)
-                job._resolve(error=exc)
-            else:
-                job._resolve(decision)
-            finally:
-                self.metrics.running.dec()
+                error = exc
+            # not running any more before anyone hears the answer: a scrape right after a reply reads 0
+            self.metrics.running.dec()
+            job._resolve(decision, error=error) if error is None else job._resolve(error=error)
 
     def _infer(self, job: Job) -> Any:
         obs = job.obs

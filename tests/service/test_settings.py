@@ -37,3 +37,9 @@ def test_bad_values_are_one_line_errors_naming_the_flag(monkeypatch):
     with pytest.raises(FileNotFoundError, match="--gate"):
         serve_cli.serve(_parse(["--gate", "/nonexistent/gate.onnx"]))
     assert Settings().queue_size == 8
+
+
+def test_threshold_units_follow_the_gate_kind():
+    assert Settings(gate_kind="speed", threshold=6.5).threshold == 6.5  # m/s for the speed gate
+    with pytest.raises(ValueError, match="--threshold / BLUEVLA_THRESHOLD: must be in"):
+        serve_cli.serve(_parse(["--gate-kind", "random", "--threshold", "2"]))
