@@ -1,8 +1,10 @@
 """The embedded default gate: an MLP of BLUE's shape with seeded random weights, honestly reported as untrained.
 
-Its threshold is the 80th percentile of its probabilities on deterministic synthetic road frames, so about 20%
-of such frames take language (the paper's trained gate: 21.4% on Bench2Drive). Recalibrate it on real traffic
-with `bluevla gate calibrate`; train a real one with `bluevla gate train`.
+Its threshold is the 80th percentile of its probabilities on deterministic synthetic front-camera frames, so
+about 20% of such frames take language (the paper's trained gate: 21.4% on Bench2Drive). An untrained gate's
+probabilities shift with image statistics: on highway-env's flat top-down renders every frame lands on one side
+(measured: p 0.500–0.506 there vs 0.435–0.473 on camera-style frames, threshold 0.482, so all go to language).
+Recalibrate on recorded traffic with `bluevla gate calibrate`; train a real one with `bluevla gate train`.
 """
 
 from __future__ import annotations
@@ -88,8 +90,13 @@ def backbone_fingerprint(model) -> str:
 def default_gate(model, *, seed: int = 0, calibration_frames: int = 16) -> OnnxGate:
     """The default gate for `model`, from the cache when this backbone's was built before (calibration costs
     one prefill per frame: seconds on `tiny`, minutes on `simlingo-1b`)."""
+    from .synthetic import synthetic_frames
+
+    frames = hashlib.sha256()  # the calibration input itself is part of the key: change the frames, lose the entry
+    for f in synthetic_frames(calibration_frames, seed=CALIBRATION_SEED):
+        frames.update(f.image.tobytes() + f.target_points.tobytes() + np.float64(f.speed).tobytes())
     key = hashlib.sha256(
-        f"{backbone_fingerprint(model)}:{seed}:{calibration_frames}:{CALIBRATION_VERSION}".encode()
+        f"{backbone_fingerprint(model)}:{seed}:{frames.hexdigest()}:{CALIBRATION_VERSION}".encode()
     ).hexdigest()[:20]
     directory = cache_root() / "default-gate" / key
     cached = directory / "default_gate.onnx"
