@@ -4,7 +4,8 @@ Logic and gains follow SimLingo's CARLA agent (DESIGN.md, "Control"). Inputs are
 frame: metres, x forward, **y left**. Outputs use CARLA's `VehicleControl` convention:
 
 - `steer` in [-1, 1], **positive = turn right** (CARLA), so a route bending left (y > 0) gives steer < 0.
-  A simulator whose steering is positive-left (highway-env's continuous action) negates it.
+  highway-env's continuous steering is positive-right too (its y axis points down the frame), so `bluevla sim`
+  applies it unchanged; a simulator whose steering is positive-left negates it.
 - `throttle` in [0, 1]; 0 whenever `brake` is set.
 - `brake` a bool (CARLA takes it as 0.0 / 1.0).
 
