@@ -3,11 +3,19 @@ and a wrapper that holds the real policy's warm-up or inference until a test let
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -141,3 +149,55 @@ class HeldPolicy:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._policy, name)
+
+
+# --- real `bluevla serve` processes (e2e tests) ---
+
+BLUEVLA = Path(sys.executable).with_name("bluevla")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 30 s: every process a test starts is stopped by its PID."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@contextlib.contextmanager
+def serve_process(args: list[str], log: Path, *, env: dict[str, str] | None = None, port: int | None = None,
+                  ready_timeout_s: float = 300.0, argv0: Path | None = None):
+    """Start `bluevla serve ARGS --port P` on loopback, yield (base URL, process, /readyz statuses seen while
+    starting) once /readyz is 200, stop it afterwards. `port=None` picks a free one and passes `--port`."""
+    cmd = [str(argv0 or BLUEVLA), *args]
+    if port is None:
+        port = free_port()
+        cmd += ["--port", str(port)]
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT,
+                                env=os.environ | {"HF_HUB_OFFLINE": "1"} | (env or {}))
+    base = f"http://127.0.0.1:{port}"
+    seen: list[int] = []
+    deadline = time.monotonic() + ready_timeout_s
+    try:
+        with httpx.Client(base_url=base, timeout=5, trust_env=False) as client:
+            while not seen or seen[-1] != 200:
+                assert proc.poll() is None, f"bluevla serve exited early:\n{log.read_text()}"
+                assert time.monotonic() < deadline, f"bluevla serve never became ready:\n{log.read_text()}"
+                try:
+                    seen.append(client.get("/readyz").status_code)
+                except httpx.TransportError:
+                    pass  # not listening yet
+                time.sleep(0.1)
+        yield base, proc, seen
+    finally:
+        stop_process(proc)

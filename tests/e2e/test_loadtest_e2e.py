@@ -9,17 +9,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import socket
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from serve_support import BLUEVLA, serve_process
 
 from clients.carla_agent import CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, EARTH_RADIUS_M, CarlaDriver
 from clients.http_client import HttpPolicy
@@ -28,15 +23,8 @@ from clients.ws_client import WebsocketPolicy
 
 pytestmark = pytest.mark.slow
 
-BLUEVLA = Path(sys.executable).with_name("bluevla")
 FRAMES, WARMUP, SEED = 4, 1, 2  # per pass; synthetic frames of seed 2 have speeds 13.4, 0.6, 1.6, 2.3 m/s
 _FRAMES_TOTAL = "bluevla_frames_total"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def frame_counts(base: str) -> dict[str, float]:
@@ -52,33 +40,9 @@ def frame_counts(base: str) -> dict[str, float]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    port = _free_port()
     log = tmp_path_factory.mktemp("serve-loadtest") / "serve.log"
-    env = os.environ | {"HF_HUB_OFFLINE": "1"}
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [str(BLUEVLA), "serve", "--port", str(port), "--gate-kind", "speed", "--log-level", "warning"], stdout=out, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 300
-    try:
-        while True:
-            assert proc.poll() is None, f"server exited early:\n{log.read_text()}"
-            assert time.monotonic() < deadline, f"server never became ready:\n{log.read_text()}"
-            try:
-                if httpx.get(f"{base}/readyz", timeout=5, trust_env=False).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
+    with serve_process(["serve", "--gate-kind", "speed", "--log-level", "warning"], log) as (base, _, _):
         yield base
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
 
 
 def test_loadtest_report_agrees_with_server_metrics(server, tmp_path):

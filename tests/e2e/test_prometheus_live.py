@@ -8,12 +8,9 @@ from __future__ import annotations
 import math
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -30,28 +27,12 @@ from deploy_support import (
     promql_metric_names,
     recorded_names,
 )
-from serve_support import MSGPACK, camera_frame, msgpack_body, scrape
+from serve_support import MSGPACK, camera_frame, free_port, msgpack_body, scrape, serve_process, stop_process
 
 pytestmark = pytest.mark.slow
 
 LANGUAGE_FRAMES, DIRECT_FRAMES = 1, 4  # activation ratio 0.2; a tiny-backbone language frame is 100 tokens
 SCRAPE_S = 1  # scrape and rule-evaluation interval for the test Prometheus
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def image_entry() -> tuple[list[str], dict[str, str]]:
@@ -86,28 +67,12 @@ def server(tmp_path_factory):
     its mode, so the gate does not change the traffic."""
     argv, image_env = image_entry()
     assert argv[0] == "bluevla"
-    port = _free_port()
-    env = os.environ | image_env | {"BLUEVLA_HOST": "127.0.0.1", "BLUEVLA_PORT": str(port),
-                                    "BLUEVLA_GATE_KIND": "speed", "BLUEVLA_LOG_LEVEL": "warning"}
+    port = free_port()
+    env = image_env | {"BLUEVLA_HOST": "127.0.0.1", "BLUEVLA_PORT": str(port),
+                       "BLUEVLA_GATE_KIND": "speed", "BLUEVLA_LOG_LEVEL": "warning"}
     log = tmp_path_factory.mktemp("bluevla") / "serve.log"
-    with open(log, "wb") as sink:
-        proc = subprocess.Popen([str(Path(sys.executable).with_name("bluevla")), *argv[1:]], env=env,
-                                stdout=sink, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 240
-        while True:
-            assert proc.poll() is None, f"bluevla serve exited:\n{log.read_text()}"
-            assert time.monotonic() < deadline, f"bluevla serve never became ready:\n{log.read_text()}"
-            try:
-                if httpx.get(base + "/readyz", timeout=5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
+    with serve_process(argv[1:], log, env=env, port=port, ready_timeout_s=240) as (base, _, _):
         yield base, port
-    finally:
-        _stop(proc)
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +90,7 @@ def prometheus(server, tmp_path_factory):
     (job,) = [j for j in config["scrape_configs"] if j["job_name"] == "bluevla"]
     job["static_configs"] = [{"targets": [f"127.0.0.1:{port}"]}]
     (tmp / "prometheus.yml").write_text(yaml.safe_dump(config))
-    web_port = _free_port()
+    web_port = free_port()
     log = tmp / "prometheus.log"
     with open(log, "wb") as sink:
         proc = subprocess.Popen([binary, f"--config.file={tmp / 'prometheus.yml'}", f"--storage.tsdb.path={tmp / 'data'}",
@@ -142,12 +107,12 @@ def prometheus(server, tmp_path_factory):
                 frames = query(base, 'sum(bluevla_frames_total{job="bluevla"})')
                 if up and up[0][1] == 1 and frames:
                     break
-            except httpx.TransportError:
-                pass
+            except (httpx.TransportError, ValueError):
+                pass  # not listening yet, or 503 "Service Unavailable" (plain text) while its storage opens
             time.sleep(0.2)
         yield base
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def query(base: str, promql: str) -> list[tuple[dict, float]]:
@@ -262,5 +227,5 @@ def test_image_healthcheck_command_passes_on_the_live_server(server) -> None:
     cmd[0] = sys.executable  # the image's python3 is its venv's python, as this one is
     ok = subprocess.run(cmd, env=os.environ | {"BLUEVLA_PORT": str(port)}, capture_output=True, timeout=30)
     assert ok.returncode == 0, ok.stderr.decode()
-    down = subprocess.run(cmd, env=os.environ | {"BLUEVLA_PORT": str(_free_port())}, capture_output=True, timeout=30)
+    down = subprocess.run(cmd, env=os.environ | {"BLUEVLA_PORT": str(free_port())}, capture_output=True, timeout=30)
     assert down.returncode != 0

@@ -4,13 +4,9 @@ own WebsocketClientPolicy; /metrics parsed as Prometheus text and compared with 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import socket
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -19,6 +15,8 @@ import websockets.sync.client
 
 from clients import protocol as P
 from serve_support import (
+    BLUEVLA,
+    serve_process,
     JSON,
     MSGPACK,
     TARGET_POINTS,
@@ -32,48 +30,17 @@ from serve_support import (
     ws_bad_messages,
 )
 
-BLUEVLA = Path(sys.executable).with_name("bluevla")
 FRAME = camera_frame(1)
 LIMIT = 4 * 1024 * 1024
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    """(base URL, readiness statuses seen while starting). Settings come from flags and BLUEVLA_* variables."""
-    port = _free_port()
+    """(base URL, readiness statuses seen while starting, process). Settings come from flags and BLUEVLA_*."""
     log = tmp_path_factory.mktemp("serve") / "serve.log"
-    env = os.environ | {"BLUEVLA_QUEUE_SIZE": "3", "BLUEVLA_MAX_BODY_BYTES": str(LIMIT), "HF_HUB_OFFLINE": "1"}
-    with open(log, "wb") as out:
-        proc = subprocess.Popen([str(BLUEVLA), "serve", "--port", str(port), "--log-level", "warning"],
-                                stdout=out, stderr=subprocess.STDOUT, env=env)
-    base = f"http://127.0.0.1:{port}"
-    seen: list[int] = []
-    deadline = time.monotonic() + 240
-    try:
-        with httpx.Client(base_url=base, timeout=5) as c:
-            while not seen or seen[-1] != 200:
-                assert proc.poll() is None, f"server exited early:\n{log.read_text()}"
-                assert time.monotonic() < deadline, f"server never became ready:\n{log.read_text()}"
-                try:
-                    seen.append(c.get("/readyz").status_code)
-                except httpx.TransportError:
-                    pass  # not listening yet
-                time.sleep(0.1)
+    env = {"BLUEVLA_QUEUE_SIZE": "3", "BLUEVLA_MAX_BODY_BYTES": str(LIMIT)}
+    with serve_process(["serve", "--log-level", "warning"], log, env=env, ready_timeout_s=240) as (base, proc, seen):
         yield base, seen, proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
 
 
 @pytest.fixture()

@@ -6,58 +6,26 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
-import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
+from serve_support import BLUEVLA, serve_process
 
 pytest.importorskip("highway_env")
 pytestmark = pytest.mark.slow
 
-BLUEVLA = Path(sys.executable).with_name("bluevla")
 STEPS = 3  # agent steps per route: enough for a closed loop, short enough for CPU inference
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     """(base URL, record folder) of a serve process that records frames whose observation asks for it."""
     root = tmp_path_factory.mktemp("serve-sim")
-    record_dir, log = root / "features", root / "serve.log"
-    port = _free_port()
-    with open(log, "wb") as out:
-        proc = subprocess.Popen(
-            [str(BLUEVLA), "serve", "--port", str(port), "--record", str(record_dir), "--record-mode", "opt-in",
-             "--log-level", "warning"], stdout=out, stderr=subprocess.STDOUT, env=os.environ | {"HF_HUB_OFFLINE": "1"})
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 300
-    try:
-        while True:
-            assert proc.poll() is None, f"server exited early:\n{log.read_text()}"
-            assert time.monotonic() < deadline, f"server never became ready:\n{log.read_text()}"
-            try:
-                if httpx.get(f"{base}/readyz", timeout=5, trust_env=False).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
+    record_dir = root / "features"
+    args = ["serve", "--record", str(record_dir), "--record-mode", "opt-in", "--log-level", "warning"]
+    with serve_process(args, root / "serve.log") as (base, proc, _):
         yield base, record_dir, proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
 
 
 def _bluevla(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
