@@ -20,20 +20,31 @@ def load_policy(
     seed: int = 0,
     max_new_tokens: int | None = None,
     calibration_frames: int | None = None,
+    device: str = "auto",
     **gate_params,
 ) -> "Policy":
     """A ready policy: backbone (preset name or directory) + gate (ONNX file, a baseline kind, or the default).
 
     With `gate_kind="mlp"` and no `gate`, the embedded default gate is built: untrained, its threshold
     calibrated so about 20% of synthetic road frames take language (unless `threshold` is given).
+    `device`: "auto" (CUDA when available, else CPU), "cpu", "cuda", "cuda:1", ….
     """
+    import torch
 
     from .backbone import load_backbone
     from .default_gate import default_gate
     from .gate import load_onnx_gate
     from .policy import Policy
 
-    model = load_backbone(backbone, seed=seed)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        torch_device = torch.device(device)
+    except RuntimeError as exc:
+        raise ValueError(f"device: {exc}") from None
+    if torch_device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {device!r} asked for, but torch sees no CUDA device")
+    model = load_backbone(backbone, seed=seed).to(torch_device)
     if gate_kind == "mlp":
         if gate is not None:
             gate_obj = load_onnx_gate(gate, threshold=threshold)

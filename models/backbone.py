@@ -82,6 +82,14 @@ class SimLingoBackbone(nn.Module):
         self.eval().requires_grad_(False)
 
     @property
+    def device(self) -> torch.device:
+        return self.action_queries.device
+
+    def embed_token(self, token_id: int) -> torch.Tensor:
+        """(1, d) embedding of one generated token."""
+        return self.embed_tokens(torch.tensor([token_id], device=self.device))
+
+    @property
     def hidden_size(self) -> int:
         return self.cfg.language.hidden_size
 

@@ -73,11 +73,11 @@ def generate_cached(
         if token == model.eos_token_id or len(stream.ids) >= max_new_tokens:
             break
         _check(cancelled)
-        h = forward(model, model.embed_tokens(torch.tensor([token])), cache)  # (1, d)
+        h = forward(model, model.embed_token(token), cache)  # (1, d)
         token = _greedy(model, h[-1])
     _check(cancelled)
     # The last chosen token is not in the cache yet: it goes in with the queries.
-    query_hidden = queries_after(model, model.embed_tokens(torch.tensor([token])), cache)
+    query_hidden = queries_after(model, model.embed_token(token), cache)
     return Generation(stream.ids, stream.text, query_hidden, times)
 
 
@@ -98,7 +98,7 @@ def generate_reference(
         token = _greedy(model, forward(model, seq)[-1])
         stream.push(token)
         times.append(time.perf_counter())
-        seq = torch.cat([seq, model.embed_tokens(torch.tensor([token]))])
+        seq = torch.cat([seq, model.embed_token(token)])
         if token == model.eos_token_id or len(stream.ids) >= max_new_tokens:
             break
     query_hidden = queries_after(model, seq, None)  # (30, d) from one more full pass

@@ -83,7 +83,7 @@ def backbone_fingerprint(model) -> str:
     digest.update(model.tokenizer.to_str().encode())
     for tensor in (model.action_queries, model.vlm.lm_head.weight[:4], model.path_head[0].weight,
                    next(model.vlm.model.vision_tower.parameters()).flatten()[:4096]):
-        digest.update(tensor.detach().float().contiguous().numpy().tobytes())
+        digest.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
     return digest.hexdigest()
 
 

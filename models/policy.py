@@ -108,19 +108,21 @@ class Policy:
         cfg = self.cfg
         tiles = preprocess(image, tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
                            crop_bottom_fraction=cfg.crop_bottom_fraction)
-        pixels = torch.from_numpy(tiles.pixels)
-        ids = self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile)  # 512 for the 1024×512 camera
+        device = self.model.device
+        pixels = torch.from_numpy(tiles.pixels).to(device)
+        ids = self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile).to(device)  # 512 image tokens here
+        tp_t = torch.from_numpy(tp).to(device)
         clock.lap("preprocess")
         _check(cancelled)
 
         model = self.model
         image_tokens = model.image_features(pixels)  # (n_tiles · 256, d)
-        embeds = prompt_embeddings(model, ids, image_tokens, torch.from_numpy(tp))
+        embeds = prompt_embeddings(model, ids, image_tokens, tp_t)
         clock.lap("vision")
         _check(cancelled)
 
         prefill = fused_prefill(model, embeds) if strategy == "fused" else reference_prefill(model, embeds)
-        hidden = prefill.hidden.float().numpy().copy()  # (d,)
+        hidden = prefill.hidden.float().cpu().numpy().copy()  # (d,)
         clock.lap("prefill")
 
         prob = float(self.gate.probability(hidden, GateContext(speed=speed, ego=ego)))
@@ -139,7 +141,7 @@ class Policy:
         elif strategy == "fused":
             query_hidden = prefill.query_hidden  # the direct action came with the prefill
         else:  # the reference re-encodes the image and runs [prompt ; queries] again
-            again = prompt_embeddings(model, ids, model.image_features(pixels), torch.from_numpy(tp))
+            again = prompt_embeddings(model, ids, model.image_features(pixels), tp_t)
             query_hidden = queries_after(model, again, None)
         route, speed_wps = model.action_from_queries(query_hidden)
         clock.lap("decode_action")
@@ -148,8 +150,8 @@ class Policy:
         ttft = (token_times[0] - clock.start) * 1e3 if token_times else None
         gaps = tuple(float(b - a) * 1e3 for a, b in zip(token_times, token_times[1:]))
         return Decision(
-            route=route.float().numpy().astype(np.float32),
-            speed_wps=speed_wps.float().numpy().astype(np.float32),
+            route=route.float().cpu().numpy(),
+            speed_wps=speed_wps.float().cpu().numpy(),
             text=text,
             gate_prob=prob,
             language=language,
@@ -175,6 +177,7 @@ class Policy:
         return {
             "backbone": cfg.name,
             "seed": cfg.seed,
+            "device": str(self.model.device),
             "hidden_size": self.hidden_size,
             "vision": {"hidden_size": cfg.vision.hidden_size, "num_layers": cfg.vision.num_layers,
                        "tile": cfg.vision.image_size, "patch": cfg.vision.patch_size},

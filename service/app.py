@@ -57,7 +57,7 @@ def _policy_loader(settings: Settings) -> Callable[[], Any]:
         from models import load_policy  # heavy (torch): only in the worker thread
 
         return load_policy(backbone=settings.backbone, gate=settings.gate, threshold=settings.threshold,
-                           gate_kind=settings.gate_kind, seed=settings.seed)
+                           gate_kind=settings.gate_kind, seed=settings.seed, device=settings.device)
 
     return load
 

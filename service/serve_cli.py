@@ -20,6 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, help="language iff gate p >= threshold [the gate's own]")
     p.add_argument("--gate-kind", dest="gate_kind", choices=GATE_KINDS, help="gate kind [mlp]")
     p.add_argument("--seed", type=int, help="seed for presets built from a config and random gates [0]")
+    p.add_argument("--device", help="torch device for the backbone: auto | cpu | cuda | cuda:N [auto]")
     p.add_argument("--host", help="bind address [127.0.0.1]")
     p.add_argument("--port", type=int, help="port, 0 picks a free one [8000]")
     p.add_argument("--queue-size", dest="queue_size", type=int, help="frames that may wait; more get 429 [8]")

@@ -20,6 +20,7 @@ class Settings(BaseSettings):
     threshold: float | None = None  # mlp/random: language iff p >= threshold; kinematic kinds: the feature threshold (their units)
     gate_kind: str = "mlp"  # mlp | random | speed | acceleration | steering | always | never
     seed: int = 0  # seed for presets built from a config (tiny) and for the random gate
+    device: str = "auto"  # torch device for the backbone: auto (CUDA when present) | cpu | cuda | cuda:N
 
     # the HTTP server
     host: str = "127.0.0.1"  # loopback unless told otherwise

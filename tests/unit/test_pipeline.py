@@ -148,3 +148,27 @@ def test_bad_inputs_name_the_field(tiny_policy, frame, kwargs, field):
     args.update(kwargs)
     with pytest.raises(ValueError, match=f"^{field}:"):
         tiny_policy.infer(**args)
+
+
+def test_device_is_reported_and_checked(tiny_policy):
+    assert tiny_policy.info()["device"] == "cpu"  # this machine has no GPU: auto → cpu
+    from models import load_policy
+
+    with pytest.raises(ValueError, match="^device:"):
+        load_policy("tiny", gate_kind="never", device="warp-drive")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: the GPU path is not tested")
+def test_cuda_policy_decides_like_the_cpu_one(tiny_policy, frame):
+    from models import load_policy
+
+    gpu = load_policy("tiny", gate_kind="never", device="cuda")
+    assert gpu.info()["device"].startswith("cuda")
+    a = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    b = gpu.infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    np.testing.assert_allclose(a.route, b.route, atol=1e-3)
+    np.testing.assert_allclose(a.hidden, b.hidden, atol=1e-3)
+    # greedy text may part ways where two logits tie within GPU rounding; the branch itself must run
+    spoken = gpu.infer(frame.image, frame.speed, frame.target_points, mode="language")
+    assert spoken.language and spoken.generated_tokens == gpu.max_new_tokens and spoken.route.shape == (20, 2)
