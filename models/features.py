@@ -5,7 +5,8 @@ about the frame (route, seed, frame index, ego pose and motion as the client sen
 (mode asked for, gate probability, decision, branch taken). Labels are built later from these rows and the
 closed-loop outcomes (`models.labels`); calibration reads `gate_prob` (`models.gate_calibrate`).
 
-Durability: rows are buffered in memory and written `shard_rows` at a time. Each shard is written under a
+Durability: rows are buffered in memory and written `shard_rows` at a time, or as soon as the oldest buffered
+row is `max_age_s` old (checked on each write). Each shard is written under a
 dot-prefixed temporary name, fsynced, atomically renamed to `features-<session>-<index>.parquet`, and the directory
 entry fsynced. A killed process therefore loses at most the rows of the shard being filled; a finished shard is
 either complete or absent, and `read_features` ignores temporary files.
@@ -69,12 +70,16 @@ def _shard_paths(directory: Path) -> list[Path]:
 class FeatureRecorder:
     """Thread-safe appender of (hidden, meta) rows to sharded Parquet files in `directory`."""
 
-    def __init__(self, directory: str | os.PathLike, shard_rows: int = 256):
+    def __init__(self, directory: str | os.PathLike, shard_rows: int = 256, max_age_s: float | None = 30.0):
         if shard_rows < 1:
             raise ValueError(f"shard_rows: must be >= 1, got {shard_rows}")
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.shard_rows = shard_rows
+        # A shard is also written once its first row is this old, so a running server's rows reach disk
+        # (and `bluevla gate calibrate`) within seconds under light traffic; None: by count only.
+        self.max_age_s = max_age_s
+        self._first_row_at: float | None = None
         # A session token keeps shards of several recorders (or restarts) in one directory apart.
         self.session = f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}-{secrets.token_hex(3)}"
         self._lock = threading.Lock()
@@ -102,7 +107,11 @@ class FeatureRecorder:
                 raise ValueError(f"hidden: expected ({self._dim},) like earlier rows, got ({vector.shape[0]},)")
             self._hidden.append(vector.copy())
             self._meta.append(row)
-            if len(self._hidden) >= self.shard_rows:
+            now = time.monotonic()
+            if self._first_row_at is None:
+                self._first_row_at = now
+            old = self.max_age_s is not None and now - self._first_row_at >= self.max_age_s
+            if len(self._hidden) >= self.shard_rows or old:
                 self._write_shard_locked()
 
     def flush(self) -> None:
@@ -139,6 +148,7 @@ class FeatureRecorder:
         self._shards_written += 1
         self.rows_written += len(self._hidden)
         self._hidden, self._meta = [], []
+        self._first_row_at = None
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -101,3 +101,22 @@ def test_concurrent_writers_lose_nothing(tmp_path):
     for worker in range(4):  # each row's hidden state still belongs to its own metadata
         rows = np.char.startswith(table.columns["request_id"].astype(str), f"{worker}-")
         assert np.all(table.hidden[rows] == worker)
+
+
+def test_rows_reach_disk_by_age_under_light_traffic(tmp_path, monkeypatch):
+    import models.features as F
+
+    clock = [1000.0]
+    monkeypatch.setattr(F.time, "monotonic", lambda: clock[0])
+    rec = F.FeatureRecorder(tmp_path, shard_rows=256, max_age_s=10.0)
+    rec.write(np.ones(8, np.float32), {"frame": 0})
+    clock[0] += 5.0
+    rec.write(np.ones(8, np.float32), {"frame": 1})
+    assert rec.rows_written == 0  # younger than 10 s: still buffered
+    clock[0] += 5.0
+    rec.write(np.ones(8, np.float32), {"frame": 2})
+    assert rec.rows_written == 3  # the oldest row turned 10 s: a short shard is written
+    assert list(F.read_features(tmp_path).columns["frame"]) == [0, 1, 2]
+    rec.write(np.ones(8, np.float32), {"frame": 3})
+    assert rec.rows_written == 3  # the age clock restarted with the new shard
+    rec.close()
