@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .prefill import Prefill, forward, queries_after
-from .types import Cancelled
+from .types import raise_if_cancelled
 
 
 @dataclass
@@ -44,10 +44,6 @@ class TextStream:
             self.on_piece(piece)
 
 
-def _check(cancelled: Callable[[], bool] | None) -> None:
-    if cancelled is not None and cancelled():
-        raise Cancelled()
-
 
 def _greedy(model, hidden: torch.Tensor) -> int:
     return int(torch.argmax(model.logits(hidden)))
@@ -72,10 +68,10 @@ def generate_cached(
         times.append(time.perf_counter())
         if token == model.eos_token_id or len(stream.ids) >= max_new_tokens:
             break
-        _check(cancelled)
+        raise_if_cancelled(cancelled)
         h = forward(model, model.embed_token(token), cache)  # (1, d)
         token = _greedy(model, h[-1])
-    _check(cancelled)
+    raise_if_cancelled(cancelled)
     # The last chosen token is not in the cache yet: it goes in with the queries.
     query_hidden = queries_after(model, model.embed_token(token), cache)
     return Generation(stream.ids, stream.text, query_hidden, times)
@@ -94,7 +90,7 @@ def generate_reference(
     times: list[float] = []
     seq = prefill.prompt_embeds  # (T, d)
     while True:
-        _check(cancelled)
+        raise_if_cancelled(cancelled)
         token = _greedy(model, forward(model, seq)[-1])
         stream.push(token)
         times.append(time.perf_counter())

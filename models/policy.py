@@ -22,7 +22,7 @@ from .gate import Gate, GateContext, check_gate_fits
 from .preprocess import preprocess
 from .prefill import fused_prefill, queries_after, reference_prefill
 from .prompt import PromptBuilder, prompt_embeddings
-from .types import MODES, STAGES, Cancelled, Decision, EgoState
+from .types import MODES, STAGES, Decision, EgoState, raise_if_cancelled
 
 STRATEGIES = ("fused", "reference")
 CAMERA_SIZE = (512, 1024)  # (H, W) of SimLingo's front camera
@@ -38,10 +38,6 @@ class _Stopwatch:
         self.ms[stage] += (now - self.last) * 1e3
         self.last = now
 
-
-def _check(cancelled: Callable[[], bool] | None) -> None:
-    if cancelled is not None and cancelled():
-        raise Cancelled()
 
 
 def validate_inputs(speed: Any, target_points: Any, mode: str) -> tuple[float, np.ndarray]:
@@ -113,13 +109,13 @@ class Policy:
         ids = self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile).to(device)  # 512 image tokens here
         tp_t = torch.from_numpy(tp).to(device)
         clock.lap("preprocess")
-        _check(cancelled)
+        raise_if_cancelled(cancelled)
 
         model = self.model
         image_tokens = model.image_features(pixels)  # (n_tiles · 256, d)
         embeds = prompt_embeddings(model, ids, image_tokens, tp_t)
         clock.lap("vision")
-        _check(cancelled)
+        raise_if_cancelled(cancelled)
 
         prefill = fused_prefill(model, embeds) if strategy == "fused" else reference_prefill(model, embeds)
         hidden = prefill.hidden.float().cpu().numpy().copy()  # (d,)
@@ -130,7 +126,7 @@ class Policy:
         clock.lap("gate")
         if on_gate is not None:
             on_gate(prob, language)
-        _check(cancelled)
+        raise_if_cancelled(cancelled)
 
         text, token_ids, token_times = None, [], []
         if language:

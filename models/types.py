@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -44,3 +45,9 @@ class Decision:
 
 class Cancelled(Exception):
     """Raised inside `Policy.infer` when the caller's `cancelled()` turns true (client went away)."""
+
+
+def raise_if_cancelled(cancelled: Callable[[], bool] | None) -> None:
+    """Polled between stages and tokens: the caller's `cancelled()` turning true stops the frame."""
+    if cancelled is not None and cancelled():
+        raise Cancelled()
