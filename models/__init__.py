@@ -52,7 +52,7 @@ def load_policy(
             if calibration_frames is None:
                 n_params = sum(p.numel() for p in model.parameters())
                 calibration_frames = 16 if n_params < 200e6 else 3
-            gate_obj = default_gate(model, seed=seed, calibration_frames=calibration_frames)
+            gate_obj = default_gate(model, seed=seed, n_frames=calibration_frames)
             if threshold is not None:
                 gate_obj.threshold = float(threshold)
     else:

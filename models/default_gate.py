@@ -42,13 +42,18 @@ class _NoGate:
         return {"kind": self.kind}
 
 
-def calibration_hidden_states(model, n_frames: int) -> np.ndarray:
-    """(n, d) gate inputs of `model` on synthetic frames (direct mode: one prefill each, no text)."""
-    from .policy import Policy
+def calibration_frames(n_frames: int) -> list:
     from .synthetic import synthetic_frames
 
+    return synthetic_frames(n_frames, seed=CALIBRATION_SEED)
+
+
+def calibration_hidden_states(model, n_frames: int, frames: list | None = None) -> np.ndarray:
+    """(n, d) gate inputs of `model` on the synthetic calibration frames (direct mode: one prefill each)."""
+    from .policy import Policy
+
     policy = Policy(model, _NoGate())
-    frames = synthetic_frames(n_frames, seed=CALIBRATION_SEED)
+    frames = frames if frames is not None else calibration_frames(n_frames)
     return np.stack([policy.infer(f.image, f.speed, f.target_points, mode="direct").hidden for f in frames])
 
 
@@ -87,16 +92,15 @@ def backbone_fingerprint(model) -> str:
     return digest.hexdigest()
 
 
-def default_gate(model, *, seed: int = 0, calibration_frames: int = 16) -> OnnxGate:
+def default_gate(model, *, seed: int = 0, n_frames: int = 16) -> OnnxGate:
     """The default gate for `model`, from the cache when this backbone's was built before (calibration costs
     one prefill per frame: seconds on `tiny`, minutes on `simlingo-1b`)."""
-    from .synthetic import synthetic_frames
-
-    frames = hashlib.sha256()  # the calibration input itself is part of the key: change the frames, lose the entry
-    for f in synthetic_frames(calibration_frames, seed=CALIBRATION_SEED):
-        frames.update(f.image.tobytes() + f.target_points.tobytes() + np.float64(f.speed).tobytes())
+    frames = calibration_frames(n_frames)
+    digest = hashlib.sha256()  # the calibration input itself is part of the key: change the frames, lose the entry
+    for f in frames:
+        digest.update(f.image.tobytes() + f.target_points.tobytes() + np.float64(f.speed).tobytes())
     key = hashlib.sha256(
-        f"{backbone_fingerprint(model)}:{seed}:{frames.hexdigest()}:{CALIBRATION_VERSION}".encode()
+        f"{backbone_fingerprint(model)}:{seed}:{digest.hexdigest()}:{CALIBRATION_VERSION}".encode()
     ).hexdigest()[:20]
     directory = cache_root() / "default-gate" / key
     cached = directory / "default_gate.onnx"
@@ -105,7 +109,7 @@ def default_gate(model, *, seed: int = 0, calibration_frames: int = 16) -> OnnxG
             return load_onnx_gate(cached)
         except ValueError:
             pass  # a damaged entry is rebuilt below
-    hidden = calibration_hidden_states(model, calibration_frames)
+    hidden = calibration_hidden_states(model, n_frames, frames)
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError:

@@ -20,17 +20,17 @@ def test_default_gate_is_reported_untrained_and_calibrated(tiny_policy):
 
 def test_default_gate_is_cached_per_backbone(tiny_policy, tmp_path, monkeypatch):
     monkeypatch.setenv("BLUEVLA_CACHE_DIR", str(tmp_path))
-    first = dg.default_gate(tiny_policy.model, calibration_frames=4)
+    first = dg.default_gate(tiny_policy.model, n_frames=4)
     assert list(tmp_path.glob("default-gate/*/default_gate.onnx"))
 
     def no_calibration(*args, **kwargs):
         raise AssertionError("the cached gate should have been used")
 
     monkeypatch.setattr(dg, "calibration_hidden_states", no_calibration)
-    second = dg.default_gate(tiny_policy.model, calibration_frames=4)
+    second = dg.default_gate(tiny_policy.model, n_frames=4)
     assert second.sha256 == first.sha256 and second.threshold == first.threshold
     with pytest.raises(AssertionError, match="cached"):  # another seed is another gate
-        dg.default_gate(tiny_policy.model, seed=1, calibration_frames=4)
+        dg.default_gate(tiny_policy.model, seed=1, n_frames=4)
 
 
 def test_default_gate_sends_some_frames_each_way(tiny_policy):
