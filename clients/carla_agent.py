@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from clients.controller import Control, PIDController
+from bluevla.clients.controller import Control, PIDController
 
 EARTH_RADIUS_M = 6378137.0  # CARLA's geo-projection radius (WGS84 equatorial)
 
@@ -195,10 +195,10 @@ def load_agent_config(path: str | None) -> dict[str, str]:
 def connect_policy(config: dict[str, str]) -> PolicyClient:
     """Open the configured client after the service reports ready."""
     if config["protocol"] == "ws":
-        from clients.ws_client import WebsocketPolicy
+        from bluevla.clients.ws_client import WebsocketPolicy
 
         return WebsocketPolicy(config["url"])
-    from clients.http_client import HttpPolicy
+    from bluevla.clients.http_client import HttpPolicy
 
     return HttpPolicy(config["url"])
 

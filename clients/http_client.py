@@ -13,7 +13,7 @@ from typing import Any
 
 import httpx
 
-from clients.policy_client import (
+from bluevla.clients.policy_client import (
     ACT_PATH,
     FORMATS,
     INFO_PATH,
@@ -29,7 +29,7 @@ from clients.policy_client import (
     wait_for_ready,
     wait_for_ready_async,
 )
-from clients.protocol import ProtocolError, unpackb
+from bluevla.clients.protocol import ProtocolError, unpackb
 
 
 def decode_response(response: httpx.Response, sent_frame: int | None) -> dict:

@@ -21,7 +21,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 
-from clients.protocol import CONTENT_TYPE_JSON, CONTENT_TYPE_MSGPACK, ProtocolError, observation_to_wire, packb, parse_result
+from bluevla.clients.protocol import CONTENT_TYPE_JSON, CONTENT_TYPE_MSGPACK, ProtocolError, observation_to_wire, packb, parse_result
 
 WS_PATH = "/v1/ws"
 ACT_PATH = "/v1/act"

@@ -331,7 +331,7 @@ def result_to_wire(
     route_id: str | None = None,
     frame: int | None = None,
 ) -> dict[str, Any]:
-    """A `models.types.Decision` → reply dict. Arrays stay float32 ndarrays for msgpack, lists for JSON.
+    """A `bluevla.models.types.Decision` → reply dict. Arrays stay float32 ndarrays for msgpack, lists for JSON.
     `server_timing` is ms per stage (`<stage>_ms`), `total_ms` and `queue_ms`; by default the policy's timings."""
     route = np.asarray(decision.route, dtype=np.float32)
     speed_wps = np.asarray(decision.speed_wps, dtype=np.float32)

@@ -20,7 +20,7 @@ import websockets.asyncio.client
 import websockets.sync.client
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
-from clients.policy_client import (
+from bluevla.clients.policy_client import (
     ConnectionLost,
     PolicyClient,
     ReplyTimeout,
@@ -35,7 +35,7 @@ from clients.policy_client import (
     wait_for_ready_async,
     ws_endpoint,
 )
-from clients.protocol import ProtocolError, unpackb
+from bluevla.clients.protocol import ProtocolError, unpackb
 
 # No proxy (all traffic stays on the URL given), no compression (frames are already dense), no size cap
 # (a 1024×512 RGB frame is 1.5 MB), no keep-alive pings (the reply timeout is the liveness check).

@@ -33,7 +33,7 @@ COPY service service
 COPY clients clients
 RUN pip install ".${EXTRAS}"
 # The embedded default must load in the image as built: tiny backbone + default gate, one frame per branch.
-RUN HF_HUB_OFFLINE=1 python -c "from models import load_policy; load_policy(backbone='tiny').warmup()"
+RUN HF_HUB_OFFLINE=1 python -c "from bluevla.models import load_policy; load_policy(backbone='tiny').warmup()"
 
 # ---- runtime: the venv, a non-root user, the model volume --------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime

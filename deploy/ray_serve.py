@@ -79,14 +79,14 @@ def _replica_identity() -> tuple[str, int]:
 class BluevlaDeployment:
     """One replica: one policy behind the service's app.
 
-    settings: service.settings.Settings fields (backbone, gate, threshold, gate_kind, seed, queue_size, ...);
+    settings: bluevla.service.settings.Settings fields (backbone, gate, threshold, gate_kind, seed, queue_size, ...);
       host and port are Ray's (the HTTP proxy), not the replica's.
     metrics_port: when set, each replica also serves its own /metrics on metrics_port + its rank on the node, so
       Prometheus can scrape every replica (through the proxy, /metrics answers from whichever replica Ray picks).
     """
 
     def __init__(self, settings: dict[str, Any], metrics_port: int | None = None):
-        from service.settings import Settings
+        from bluevla.service.settings import Settings
 
         self._settings = Settings(**settings)
         self.replica_id, local_rank = _replica_identity()
@@ -94,7 +94,7 @@ class BluevlaDeployment:
         self._app: Any = None
 
     def __serve_build_asgi_app__(self) -> ReplicaApp:
-        from service.app import create_app
+        from bluevla.service.app import create_app
 
         self._app = create_app(self._settings)
         if self._metrics_port is not None:
@@ -118,7 +118,7 @@ def build_app(settings: dict[str, Any], metrics_port: int | None = None,
     Bad settings fail here, in the driver, naming the field, before any replica starts."""
     from pydantic import ValidationError
 
-    from service.settings import Settings
+    from bluevla.service.settings import Settings
 
     try:
         Settings(**settings)

@@ -8,7 +8,7 @@ from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING  # noqa: E402
 
 if TYPE_CHECKING:
-    from .policy import Policy
+    from bluevla.models.policy import Policy
 
 
 def load_policy(
@@ -31,10 +31,10 @@ def load_policy(
     """
     import torch
 
-    from .backbone import load_backbone
-    from .default_gate import default_gate
-    from .gate import load_onnx_gate
-    from .policy import Policy
+    from bluevla.models.backbone import load_backbone
+    from bluevla.models.default_gate import default_gate
+    from bluevla.models.gate import load_onnx_gate
+    from bluevla.models.policy import Policy
 
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -58,7 +58,7 @@ def load_policy(
     else:
         if gate is not None:
             raise ValueError(f"gate: a gate file is only used with gate kind 'mlp', not {gate_kind!r}")
-        from .gate_baselines import make_baseline_gate
+        from bluevla.models.gate_baselines import make_baseline_gate
 
         if threshold is not None:
             gate_params["threshold"] = threshold

@@ -16,8 +16,8 @@ from tokenizers import Tokenizer
 from torch import nn
 from transformers import InternVLConfig, InternVLForConditionalGeneration, InternVLVisionConfig, Qwen2Config
 
-from .config import BackboneConfig, preset
-from .tokenizer import EOS, IMG_CONTEXT, TARGET_POINT, build_tokenizer, load_tokenizer
+from bluevla.models.config import BackboneConfig, preset
+from bluevla.models.tokenizer import EOS, IMG_CONTEXT, TARGET_POINT, build_tokenizer, load_tokenizer
 
 CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE = "bluevla_backbone.json", "model.safetensors", "tokenizer.json"
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .prefill import Prefill, forward, queries_after
-from .types import raise_if_cancelled
+from bluevla.models.prefill import Prefill, forward, queries_after
+from bluevla.models.types import raise_if_cancelled
 
 
 @dataclass

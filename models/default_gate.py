@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .gate import OnnxGate, load_onnx_gate
-from .gate_export import GateMLP, export_gate
+from bluevla.models.gate import OnnxGate, load_onnx_gate
+from bluevla.models.toolkit.gate_export import GateMLP, export_gate
 
 TARGET_ACTIVATION = 0.20
 CALIBRATION_SEED = 1234
@@ -43,14 +43,14 @@ class _NoGate:
 
 
 def calibration_frames(n_frames: int) -> list:
-    from .synthetic import synthetic_frames
+    from bluevla.models.synthetic import synthetic_frames
 
     return synthetic_frames(n_frames, seed=CALIBRATION_SEED)
 
 
 def calibration_hidden_states(model, n_frames: int, frames: list | None = None) -> np.ndarray:
     """(n, d) gate inputs of `model` on the synthetic calibration frames (direct mode: one prefill each)."""
-    from .policy import Policy
+    from bluevla.models.policy import Policy
 
     policy = Policy(model, _NoGate())
     frames = frames if frames is not None else calibration_frames(n_frames)

@@ -3,7 +3,7 @@
 A row holds the gate's input (the hidden state at the last prompt token, (d,) float32) and what the request said
 about the frame (route, seed, frame index, ego pose and motion as the client sent them) plus what the server did
 (mode asked for, gate probability, decision, branch taken). Labels are built later from these rows and the
-closed-loop outcomes (`models.labels`); calibration reads `gate_prob` (`models.gate_calibrate`).
+closed-loop outcomes (`bluevla.models.toolkit.labels`); calibration reads `gate_prob` (`bluevla.models.toolkit.gate_calibrate`).
 
 Durability: rows are buffered in memory and written `shard_rows` at a time, or as soon as the oldest buffered
 row is `max_age_s` old (checked on each write). Each shard is written under a

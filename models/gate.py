@@ -13,8 +13,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .gate_export import ONNX_INPUT, ONNX_OUTPUT, metadata_path, sha256_file
-from .types import EgoState
+from bluevla.models.toolkit.gate_export import ONNX_INPUT, ONNX_OUTPUT, metadata_path, sha256_file
+from bluevla.models.types import EgoState
 
 DEFAULT_THRESHOLD = 0.66  # BLUE's released threshold
 

@@ -1,6 +1,6 @@
 """Baseline gates that ignore the hidden state: constant, random and kinematic (`bluevla serve --gate-kind`).
 
-They follow the same protocol as the learned gate (`models.gate.Gate`): `probability(hidden, ctx)` returns a
+They follow the same protocol as the learned gate (`bluevla.models.gate.Gate`): `probability(hidden, ctx)` returns a
 score p in [0, 1] and the frame takes the language branch iff p >= `gate.threshold`, so they are reported in
 `/v1/info` and in the metrics exactly like the learned gate.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .gate import GateContext
+from bluevla.models.gate import GateContext
 
 BASELINE_KINDS = ("random", "speed", "acceleration", "steering", "always", "never")
 KINEMATIC_KINDS = ("speed", "acceleration", "steering")

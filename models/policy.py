@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import __version__
-from .backbone import SimLingoBackbone
-from .decoders import generate_cached, generate_reference
-from .gate import Gate, GateContext, check_gate_fits
-from .preprocess import preprocess
-from .prefill import fused_prefill, queries_after, reference_prefill
-from .prompt import PromptBuilder, prompt_embeddings
-from .types import MODES, STAGES, Decision, EgoState, raise_if_cancelled
+from bluevla.models import __version__
+from bluevla.models.backbone import SimLingoBackbone
+from bluevla.models.decoders import generate_cached, generate_reference
+from bluevla.models.gate import Gate, GateContext, check_gate_fits
+from bluevla.models.preprocess import preprocess
+from bluevla.models.prefill import fused_prefill, queries_after, reference_prefill
+from bluevla.models.prompt import PromptBuilder, prompt_embeddings
+from bluevla.models.types import MODES, STAGES, Decision, EgoState, raise_if_cancelled
 
 STRATEGIES = ("fused", "reference")
 CAMERA_SIZE = (512, 1024)  # (H, W) of SimLingo's front camera

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from tokenizers import Tokenizer
 
-from .tokenizer import IM_END, IM_START, IMG_CONTEXT, IMG_END, IMG_START, TARGET_POINT
+from bluevla.models.tokenizer import IM_END, IM_START, IMG_CONTEXT, IMG_END, IMG_START, TARGET_POINT
 
 
 def prompt_text(speed: float, num_image_tokens: int) -> str:

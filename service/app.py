@@ -11,10 +11,10 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from clients.protocol import MODES, PROTOCOL_VERSION, error_to_wire
-from service.metrics import ServiceMetrics
-from service.settings import Settings
-from service.worker import InferenceWorker
+from bluevla.clients.protocol import MODES, PROTOCOL_VERSION, error_to_wire
+from bluevla.service.metrics import ServiceMetrics
+from bluevla.service.settings import Settings
+from bluevla.service.worker import InferenceWorker
 
 log = logging.getLogger("bluevla.app")
 
@@ -54,7 +54,7 @@ class ServiceState:
 
 def _policy_loader(settings: Settings) -> Callable[[], Any]:
     def load() -> Any:
-        from models import load_policy  # heavy (torch): only in the worker thread
+        from bluevla.models import load_policy  # heavy (torch): only in the worker thread
 
         return load_policy(backbone=settings.backbone, gate=settings.gate, threshold=settings.threshold,
                            gate_kind=settings.gate_kind, seed=settings.seed, device=settings.device)
@@ -78,7 +78,7 @@ def create_app(
     async def lifespan(app: FastAPI):
         recorder = None
         if settings.record is not None:
-            from models.features import FeatureRecorder
+            from bluevla.models.features import FeatureRecorder
 
             recorder = FeatureRecorder(settings.record)
         worker = InferenceWorker(metrics, settings.queue_size, recorder, record_all=settings.record_mode == "all")
@@ -99,7 +99,7 @@ def create_app(
         return JSONResponse(error_to_wire("internal", f"internal error: {type(exc).__name__}", status=500),
                             status_code=500)
 
-    from service import routes_act, routes_ops, routes_ws
+    from bluevla.service import routes_act, routes_ops, routes_ws
 
     app.include_router(routes_ops.router)
     app.include_router(routes_act.router)

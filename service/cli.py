@@ -12,12 +12,12 @@ import sys
 
 # Each module's `register(subparsers)` adds its subcommand(s) and sets `func` on them.
 COMMAND_MODULES = (
-    "service.serve_cli",  # serve
-    "models.bench_cli",  # bench-model
-    "models.gate_cli",  # gate import-blue | train | export | calibrate
-    "models.analyze_cli",  # analyze results | impact
-    "clients.sim_cli",  # sim
-    "clients.loadtest_cli",  # loadtest
+    "bluevla.service.serve_cli",  # serve
+    "bluevla.models.toolkit.bench_cli",  # bench-model
+    "bluevla.models.toolkit.gate_cli",  # gate import-blue | train | export | calibrate
+    "bluevla.models.toolkit.analyze_cli",  # analyze results | impact
+    "bluevla.clients.sim.cli",  # sim
+    "bluevla.clients.loadtest.cli",  # loadtest
 )
 
 

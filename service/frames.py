@@ -10,7 +10,7 @@ import uuid
 from collections.abc import Awaitable
 from typing import Any
 
-from clients.protocol import (
+from bluevla.clients.protocol import (
     MSGPACK_CONTENT_TYPES,
     Observation,
     ProtocolError,
@@ -20,8 +20,8 @@ from clients.protocol import (
     result_to_wire,
     unpackb,
 )
-from models.types import Cancelled
-from service.worker import Job, NotReady, QueueFull
+from bluevla.models.types import Cancelled
+from bluevla.service.worker import Job, NotReady, QueueFull
 
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 REJECTED_KINDS = ("body_too_large", "unsupported_media_type")  # counted as rejections, not errors

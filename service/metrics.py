@@ -15,7 +15,7 @@ from typing import Any
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-from models.types import STAGES
+from bluevla.models.types import STAGES
 
 # end-to-end request seconds: dense below 200 ms, sparse up to 10 s
 REQUEST_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2,
@@ -82,7 +82,7 @@ class ServiceMetrics:
         self.model_info.labels(preset=preset, gate_sha256=gate_sha256 or "", threshold=repr(float(threshold))).set(1)
 
     def observe_frame(self, decision: Any, request_seconds: float) -> None:
-        """One answered frame: `decision` is a models.types.Decision (timings in ms)."""
+        """One answered frame: `decision` is a bluevla.models.types.Decision (timings in ms)."""
         branch = "language" if decision.language else "direct"
         self.frames.labels(branch=branch).inc()
         self.request_duration.labels(branch=branch).observe(request_seconds)

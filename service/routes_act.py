@@ -12,8 +12,8 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
-from clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, packb
-from service.frames import (
+from bluevla.clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, packb
+from bluevla.service.frames import (
     ClientGone,
     body_is_msgpack,
     build_reply,
@@ -24,7 +24,7 @@ from service.frames import (
     request_id,
     wait_for_job,
 )
-from service.worker import Job
+from bluevla.service.worker import Job
 
 router = APIRouter()
 

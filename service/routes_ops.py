@@ -6,7 +6,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
-from clients.protocol import error_to_wire
+from bluevla.clients.protocol import error_to_wire
 
 router = APIRouter()
 

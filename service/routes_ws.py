@@ -15,9 +15,9 @@ from typing import Any
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
-from clients.protocol import ProtocolError, packb
-from service.frames import build_reply, check_size, describe_error, parse_body, record_frame
-from service.worker import Job
+from bluevla.clients.protocol import ProtocolError, packb
+from bluevla.service.frames import build_reply, check_size, describe_error, parse_body, record_frame
+from bluevla.service.worker import Job
 
 router = APIRouter()
 log = logging.getLogger("bluevla.ws")

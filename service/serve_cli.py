@@ -1,5 +1,5 @@
 """`bluevla serve`: run the service with uvicorn. Every flag is also a BLUEVLA_* environment variable
-(flags win); unset flags fall through to the environment and then to service.settings.Settings' defaults."""
+(flags win); unset flags fall through to the environment and then to bluevla.service.settings.Settings' defaults."""
 
 from __future__ import annotations
 
@@ -43,8 +43,8 @@ def serve(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from service.app import create_app
-    from service.settings import settings_from_args
+    from bluevla.service.app import create_app
+    from bluevla.service.settings import settings_from_args
 
     try:
         settings = settings_from_args(args)

@@ -34,7 +34,7 @@ class Settings(BaseSettings):
     fps_window_s: float = Field(10.0, gt=0)  # bluevla_fps counts frames finished in the last this many seconds
     ratio_window_frames: int = Field(200, ge=1)  # bluevla_language_activation_ratio over the last N frames
 
-    # feature recording (models.features.FeatureRecorder)
+    # feature recording (bluevla.models.features.FeatureRecorder)
     record: Path | None = None  # directory for recorded gate features; None: off
     record_mode: Literal["all", "opt-in"] = "all"  # all frames, or only frames whose observation says record: true
 

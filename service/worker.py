@@ -18,9 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from clients.protocol import Observation, ProtocolError
-from models.types import Cancelled, EgoState
-from service.metrics import ServiceMetrics
+from bluevla.clients.protocol import Observation, ProtocolError
+from bluevla.models.types import Cancelled, EgoState
+from bluevla.service.metrics import ServiceMetrics
 
 log = logging.getLogger("bluevla.worker")
 _INPUT_FIELDS = ("image", "speed", "target_points", "mode", "ego")
@@ -105,7 +105,7 @@ def _ego_state(obs: Observation) -> EgoState | None:
 
 
 def recording_meta(job: Job, decision: Any) -> dict[str, Any]:
-    """The row models.features.FeatureRecorder stores next to the hidden state."""
+    """The row bluevla.models.features.FeatureRecorder stores next to the hidden state."""
     obs, ego = job.obs, job.obs.ego
     meta: dict[str, Any] = {
         "route_id": obs.route_id or "", "seed": obs.seed, "frame": obs.frame,
@@ -123,7 +123,7 @@ class InferenceWorker:
 
     def __init__(self, metrics: ServiceMetrics, queue_size: int, recorder: Any = None, record_all: bool = True):
         self.metrics = metrics
-        self.recorder = recorder  # models.features.FeatureRecorder or None
+        self.recorder = recorder  # bluevla.models.features.FeatureRecorder or None
         self.record_all = record_all  # False: only frames whose observation asks (record: true)
         self._queue: queue.Queue[Job | None] = queue.Queue(maxsize=queue_size)
         self._thread: threading.Thread | None = None

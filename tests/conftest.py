@@ -26,6 +26,6 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def tiny_policy():
     """The embedded default policy (tiny backbone, default gate), built once per test session."""
-    from models import load_policy
+    from bluevla.models import load_policy
 
     return load_policy(backbone="tiny")

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from serve_support import BLUEVLA, serve_process
 
-from clients.carla_agent import CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, EARTH_RADIUS_M, CarlaDriver
-from clients.http_client import HttpPolicy
-from clients.loadtest_frames import synthetic_frames
-from clients.ws_client import WebsocketPolicy
+from bluevla.clients.carla_agent import CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, EARTH_RADIUS_M, CarlaDriver
+from bluevla.clients.http_client import HttpPolicy
+from bluevla.clients.loadtest.frames import synthetic_frames
+from bluevla.clients.ws_client import WebsocketPolicy
 
 pytestmark = pytest.mark.slow
 

@@ -24,7 +24,7 @@ from ray_serve_driver import SPEED, TARGET_POINTS, camera, session_seeds
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
-DRIVER = Path(__file__).with_name("ray_serve_driver.py")
+DRIVER = Path(__file__).resolve().parents[1] / "support" / "ray_serve_driver.py"
 FRAMES_PER_SESSION = 2
 POSTS = 4
 GATE_KIND = "speed"  # a deterministic gate that needs no calibration at start-up (the default gate calibrates)
@@ -55,7 +55,7 @@ def ray_run(tmp_path_factory):
                                 env=os.environ | {"RAY_USAGE_STATS_ENABLED": "0"}, start_new_session=True)
     try:
         # the reference answers, computed while Ray starts
-        from models import load_policy
+        from bluevla.models import load_policy
 
         policy = load_policy(backbone="tiny", gate_kind=GATE_KIND)
         rc = proc.wait(timeout=400)

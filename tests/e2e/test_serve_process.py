@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import websockets.sync.client
 
-from clients import protocol as P
+from bluevla.clients import protocol as P
 from serve_support import (
     BLUEVLA,
     serve_process,

@@ -81,7 +81,7 @@ def test_sim_episodes_through_the_service_are_scored_and_recorded(served, tmp_pa
     # features: the server writes its buffered rows when it stops
     proc.send_signal(signal.SIGTERM)
     proc.wait(60)
-    from models.features import read_features
+    from bluevla.models.features import read_features
 
     table = read_features(record_dir)
     assert len(table) == STEPS  # only the run that asked (opt-in), one row per frame

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.settings import Settings
+from bluevla.service.app import create_app
+from bluevla.service.settings import Settings
 from serve_support import LIMIT_BYTES, camera_frame, wait_ready
 
 

@@ -8,8 +8,8 @@ import json
 import numpy as np
 from PIL import Image
 
-from clients import protocol as P
-from models.types import STAGES
+from bluevla.clients import protocol as P
+from bluevla.models.types import STAGES
 from serve_support import JSON, MSGPACK, json_body, msgpack_body
 
 RESULT_KEYS = {"route", "speed_wps", "text", "gate_prob", "language", "mode", "server_timing", "request_id"}

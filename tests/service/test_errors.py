@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from clients import protocol as P
+from bluevla.clients import protocol as P
 from serve_support import (
     LIMIT_BYTES,
     MSGPACK,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from clients import protocol as P
+from bluevla.clients import protocol as P
 from serve_support import MSGPACK, msgpack_body, metric_types, scrape, value
 
 EXPECTED_TYPES = {
@@ -64,8 +64,8 @@ def test_counters_follow_the_traffic(client, frame):
 def test_ratio_and_fps_windows():
     import numpy as np
 
-    from models.types import Decision
-    from service.metrics import ServiceMetrics
+    from bluevla.models.types import Decision
+    from bluevla.service.metrics import ServiceMetrics
 
     metrics = ServiceMetrics(fps_window_s=0.5, ratio_window_frames=4)
 

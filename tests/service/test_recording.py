@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 from fastapi.testclient import TestClient
 
-from clients import protocol as P
-from models.features import read_features
-from service.app import create_app
-from service.settings import Settings
+from bluevla.clients import protocol as P
+from bluevla.models.features import read_features
+from bluevla.service.app import create_app
+from bluevla.service.settings import Settings
 from serve_support import MSGPACK, msgpack_body, wait_ready
 
 EGO = {"x": 12.5, "y": -3.0, "yaw": 0.25, "speed": 4.0, "acceleration": -0.5, "steer": 0.1}

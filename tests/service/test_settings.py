@@ -6,8 +6,8 @@ import argparse
 
 import pytest
 
-from service import serve_cli
-from service.settings import Settings, settings_from_args
+from bluevla.service import serve_cli
+from bluevla.service.settings import Settings, settings_from_args
 
 
 def _parse(argv):

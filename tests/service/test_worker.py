@@ -9,12 +9,12 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from clients import protocol as P
-from models.types import Cancelled
-from service.app import create_app
-from service.metrics import ServiceMetrics
-from service.settings import Settings
-from service.worker import InferenceWorker, Job
+from bluevla.clients import protocol as P
+from bluevla.models.types import Cancelled
+from bluevla.service.app import create_app
+from bluevla.service.metrics import ServiceMetrics
+from bluevla.service.settings import Settings
+from bluevla.service.worker import InferenceWorker, Job
 from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, value, wait_ready
 
 

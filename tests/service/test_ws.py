@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from clients import protocol as P
+from bluevla.clients import protocol as P
 from serve_support import msgpack_body
 
 

@@ -1,0 +1,209 @@
+"""One closed-loop episode on highway-env: render → target points → service → PID controller → continuous action.
+
+Control mapping (SimLingo's controller speaks CARLA's `VehicleControl`):
+- steering: highway-env's world has y pointing down on the frame, so its positive steering angle turns the
+  vehicle to its right, the same sign as CARLA's `steer`; `steer` in [-1, 1] maps onto highway-env's ±45° range.
+- longitudinal: acceleration = THROTTLE_ACCEL·throttle − DRAG (rolling resistance, so a car that does not
+  throttle slows down as in CARLA), or −BRAKE_DECEL when braking, never below −speed/dt: the car stops instead of
+  reversing (highway-env's kinematic model would otherwise drive backwards).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bluevla.clients.controller import Control, PIDController
+from bluevla.clients.sim.results import STATUS_AGENT_CRASHED, STATUS_COMPLETED, RouteResult
+from bluevla.clients.sim.route import target_points
+from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
+from bluevla.clients.sim.scenarios import POLICY_HZ, Scenario
+
+ACCEL_RANGE = 5.0  # m/s²: highway-env ContinuousAction maps [-1, 1] onto [-5, 5]
+THROTTLE_ACCEL = 3.0  # m/s² at full throttle
+BRAKE_DECEL = 5.0  # m/s² while braking
+DRAG = 0.3  # m/s² while moving
+MIN_TIME_LIMIT_SPEED = 4.0  # m/s: the route's time limit assumes at least this average speed
+
+
+@dataclass(frozen=True)
+class StepLog:
+    """One agent step, as written to steps.jsonl."""
+
+    frame: int
+    time: float  # simulated s
+    x: float  # world m (highway-env frame)
+    y: float
+    yaw: float  # rad
+    speed: float  # m/s
+    acceleration: float  # m/s², measured over the step
+    steer: float  # applied, CARLA sign, [-1, 1]
+    throttle: float
+    brake: bool
+    target_points: list[list[float]]  # ego frame, m
+    gate_prob: float
+    language: bool
+    text: str
+    client_ms: float  # request → reply, as the client measures it
+    server_ms: float  # the policy's compute, server side (server_timing total_ms)
+    server_request_ms: float  # the server's whole time for the request, queue included (request_ms)
+    completion: float  # route completion so far, %
+
+
+@dataclass
+class EpisodeOutput:
+    result: RouteResult
+    steps: list[StepLog] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)  # annotated video frames (only when asked)
+    error: str | None = None  # the service failure that ended the episode, if any
+
+
+def control_to_action(control: Control, speed: float, dt: float) -> np.ndarray:
+    """CARLA-style control → highway-env ContinuousAction [acceleration, steering], both in [-1, 1]."""
+    if control.brake:
+        accel = -BRAKE_DECEL
+    else:
+        accel = THROTTLE_ACCEL * control.throttle - (DRAG if speed > 0.0 else 0.0)
+    accel = max(accel, -max(speed, 0.0) / dt)
+    return np.array([np.clip(accel / ACCEL_RANGE, -1.0, 1.0), np.clip(control.steer, -1.0, 1.0)], dtype=np.float64)
+
+
+def time_limit_s(route_length: float, reference_speed: float) -> float:
+    """Simulated seconds allowed for a route: twice the time at the reference speed, plus 5 s."""
+    return route_length / max(0.5 * reference_speed, MIN_TIME_LIMIT_SPEED) + 5.0
+
+
+def collision_party(env: Any) -> tuple[str, str, int] | None:
+    """(kind, type name, id) of what the crashed ego hit: the closest other crashed vehicle or hit object."""
+    ego = env.vehicle
+    best: tuple[float, tuple[str, str, int]] | None = None
+    for i, other in enumerate(env.road.vehicles):
+        if other is not ego and getattr(other, "crashed", False):
+            d = float(np.linalg.norm(other.position - ego.position))
+            if best is None or d < best[0]:
+                best = (d, ("vehicle", f"vehicle.{type(other).__name__}", i))
+    for i, obj in enumerate(getattr(env.road, "objects", [])):
+        if getattr(obj, "hit", False) or getattr(obj, "crashed", False):
+            d = float(np.linalg.norm(obj.position - ego.position))
+            if best is None or d < best[0]:
+                best = (d, ("layout", f"static.{type(obj).__name__}", i))
+    return None if best is None else best[1]
+
+
+def fit_frame(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(h, w, 3) → (H, W, 3): nearest-neighbour scale to fit, then centre on black. Unchanged when sizes match."""
+    if frame.shape[:2] == tuple(hw):
+        return frame
+    h, w = frame.shape[:2]
+    scale = min(hw[0] / h, hw[1] / w)
+    nh, nw = max(int(h * scale), 1), max(int(w * scale), 1)
+    rows = np.minimum((np.arange(nh) / scale).astype(int), h - 1)
+    cols = np.minimum((np.arange(nw) / scale).astype(int), w - 1)
+    out = np.zeros((*hw, 3), dtype=np.uint8)
+    top, left = (hw[0] - nh) // 2, (hw[1] - nw) // 2
+    out[top:top + nh, left:left + nw] = frame[rows][:, cols]
+    return out
+
+
+def ego_to_world(points: np.ndarray, xy: np.ndarray, heading: float) -> np.ndarray:
+    """Ego frame (k, 2) (x forward, y left) → highway-env world (k, 2)."""
+    p = np.asarray(points, dtype=np.float64)
+    c, s = np.cos(heading), np.sin(heading)
+    return np.stack([xy[0] + p[:, 0] * c + p[:, 1] * s, xy[1] + p[:, 0] * s - p[:, 1] * c], axis=1)
+
+
+def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: str, route_id: str,
+                infer: Callable[[dict], dict], camera_hw: tuple[int, int], max_steps: int | None = None,
+                record: bool = False, rules: Rules | None = None, video: bool = False,
+                on_step: Callable[[StepLog], None] | None = None) -> EpisodeOutput:
+    """Drive one route. `infer(observation dict) -> reply dict` is the service call (a policy client's infer)."""
+    from bluevla.clients.sim.scenarios import reset_seed
+
+    started = time.perf_counter()
+    env.reset(seed=reset_seed(seed, episode))
+    u = env.unwrapped
+    plan = scenario.plan(u, episode)
+    route = plan.route
+    monitor = RouteMonitor(route, time_limit_s(route.length, plan.reference_speed), rules or Rules())
+    monitor.start(u.vehicle.position)
+    controller = PIDController()
+    dt = 1.0 / POLICY_HZ
+    out = EpisodeOutput(result=None)  # type: ignore[arg-type]
+    accel, steer, frame = 0.0, 0.0, 0
+    while monitor.status is None:
+        if max_steps is not None and frame >= max_steps:
+            monitor.timeout("max_steps")
+            break
+        ego = u.vehicle
+        xy, heading, speed = ego.position.copy(), float(ego.heading), max(float(ego.speed), 0.0)
+        image = fit_frame(env.render(), camera_hw)
+        tps = target_points(route, monitor.progress.station, xy, heading)
+        obs = {"image": image, "speed": speed, "target_points": tps, "mode": mode, "route_id": route_id,
+               "frame": frame, "seed": seed, "record": True if record else None,
+               "ego": {"x": float(xy[0]), "y": float(xy[1]), "yaw": heading, "speed": speed,
+                       "acceleration": accel, "steer": steer}}
+        t0 = time.perf_counter()
+        try:
+            reply = infer(obs)
+        except Exception as exc:  # noqa: BLE001  the agent failed: the leaderboard records "Agent crashed"
+            out.error = f"{type(exc).__name__}: {exc}"
+            monitor.status, monitor.end_reason = STATUS_AGENT_CRASHED, "agent_error"
+            break
+        client_ms = 1000.0 * (time.perf_counter() - t0)
+        control = controller.control(reply["route"], reply["speed_wps"], speed)
+        env.step(control_to_action(control, speed, dt))
+        accel = (max(float(u.vehicle.speed), 0.0) - speed) / dt
+        steer = float(control.steer)
+        sample = EgoSample(time=(frame + 1) * dt, step=frame, xy=u.vehicle.position.copy(),
+                           speed=max(float(u.vehicle.speed), 0.0), crashed=bool(u.vehicle.crashed),
+                           on_road=bool(u.vehicle.on_road), edge=tuple(u.vehicle.lane_index[:2]),
+                           collided_with=collision_party(u) if u.vehicle.crashed else None)
+        monitor.update(sample)
+        log = StepLog(frame, sample.time, float(xy[0]), float(xy[1]), heading, speed, accel, steer,
+                      float(control.throttle), bool(control.brake), tps.round(3).tolist(),
+                      float(reply["gate_prob"]), bool(reply["language"]), str(reply.get("text") or ""), client_ms,
+                      float(reply.get("server_timing", {}).get("total_ms", float("nan"))),
+                      float(reply.get("server_timing", {}).get("request_ms", float("nan"))),
+                      monitor.progress.completion)
+        out.steps.append(log)
+        if video:
+            out.frames.append(_video_frame(u, image, log, reply, route, mode, xy, heading))
+        if on_step is not None:
+            on_step(log)
+        frame += 1
+    game_s = frame * dt
+    extra = {"steps": frame, "end_reason": monitor.end_reason, "mode": mode, "seed": seed,
+             "language_frames": sum(s.language for s in out.steps)}
+    if out.error:
+        extra["agent_error"] = out.error
+    out.result = RouteResult(
+        route_id=route_id, scenario_name=f"{plan.scenario_type}_{episode}", town_name=scenario.env_id,
+        status=monitor.status, completion=100.0 if monitor.status == STATUS_COMPLETED else monitor.progress.completion, route_length=route.length,
+        duration_game=game_s, duration_system=time.perf_counter() - started,
+        outside_lanes_percent=monitor.outside_percent, infractions=monitor.infractions, seed=seed, extra_meta=extra)
+    return out
+
+
+def _video_frame(u: Any, image: np.ndarray, log: StepLog, reply: dict, route: Any, mode: str, xy: np.ndarray,
+                 heading: float) -> np.ndarray:
+    from bluevla.clients.sim.video import annotate
+
+    surface = getattr(getattr(u, "viewer", None), "sim_surface", None)
+    scale_y = image.shape[0] / max(getattr(surface, "get_height", lambda: image.shape[0])(), 1)
+    scale_x = image.shape[1] / max(getattr(surface, "get_width", lambda: image.shape[1])(), 1)
+
+    def to_pixels(points: np.ndarray) -> np.ndarray:
+        return np.array([surface.pos2pix(float(x), float(y)) for x, y in points], dtype=np.float64) * [scale_x, scale_y]
+
+    decision = "language" if log.language else "direct"
+    lines = [f"{mode} | gate p={log.gate_prob:.2f} -> {decision} | {log.speed:.1f} m/s | frame {log.frame} | "
+             f"route {log.completion:.0f}% | {log.client_ms:.0f} ms"]
+    if log.text:
+        lines.append(log.text)
+    return annotate(image, lines, to_pixels if surface is not None else None,
+                    route_world=route.points, targets_world=ego_to_world(np.array(log.target_points), xy, heading),
+                    predicted_world=ego_to_world(np.asarray(reply["route"]), xy, heading), language=log.language)

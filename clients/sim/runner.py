@@ -1,0 +1,190 @@
+"""`bluevla sim`: closed-loop driving on highway-env through the service, in one mode, for N routes of a scenario.
+
+Writes into `--out DIR`:
+- `results.json`: the CARLA/Bench2Drive leaderboard merged result file (one record per route; clients/sim/results.py)
+- `manifest.json`: the gate toolkit's manifest with this run (`features` = the service's record folder when
+  `--record`); `--manifest PATH` also adds the run to a shared manifest, so runs of several modes and seeds can be
+  analysed together (`bluevla analyze impact PATH`)
+- `steps.jsonl`: one line per agent step (ego state, control, target points, gate decision, latencies)
+- `summary.json`: frames, language-activation ratio, client and server latency, driving score, success rate
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bluevla.clients.sim.results import manifest_entry, results_document, update_manifest, write_json
+
+MODES = ("gate", "language", "direct")
+PROTOCOLS = ("http", "ws")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    url: str  # service base URL, e.g. http://127.0.0.1:8000
+    scenario: str  # a name from bluevla.clients.sim.scenarios.SCENARIOS
+    out: Path  # output folder
+    episodes: int = 1  # routes to drive: episode indices first_episode … first_episode + episodes − 1
+    seed: int = 0  # run seed: traffic of every route
+    mode: str = "gate"  # gate | language | direct
+    max_steps: int | None = None  # per route; reaching it ends the route as a timeout
+    record: bool = False  # ask the service to record gate features of every frame
+    video: Path | None = None  # .gif / .mp4 of the first route
+    protocol: str = "http"  # http | ws
+    first_episode: int = 0
+    manifest: Path | None = None  # a shared manifest to add this run to
+    timeout_s: float = 120.0  # per reply
+    ready_timeout_s: float = 300.0  # waiting for /readyz
+
+
+def check_settings(s: SimSettings) -> None:
+    from bluevla.clients.sim.scenarios import get_scenario
+    from bluevla.clients.sim.video import check_video_path
+
+    get_scenario(s.scenario)
+    if s.mode not in MODES:
+        raise ValueError(f"--mode: expected one of {'|'.join(MODES)}, got {s.mode!r}")
+    if s.protocol not in PROTOCOLS:
+        raise ValueError(f"--protocol: expected http or ws, got {s.protocol!r}")
+    if s.episodes < 1:
+        raise ValueError(f"--episodes: must be >= 1, got {s.episodes}")
+    if s.first_episode < 0:
+        raise ValueError(f"--first-episode: must be >= 0, got {s.first_episode}")
+    if s.max_steps is not None and s.max_steps < 1:
+        raise ValueError(f"--max-steps: must be >= 1, got {s.max_steps}")
+    if s.video is not None:
+        check_video_path(s.video)
+
+
+def service_info(url: str, timeout_s: float) -> dict[str, Any]:
+    """GET /v1/info once the service is ready (also on WebSocket runs: it names the record folder)."""
+    import httpx
+
+    from bluevla.clients.policy_client import INFO_PATH, http_base, wait_for_ready
+
+    wait_for_ready(url, timeout_s)
+    with httpx.Client(base_url=http_base(url), timeout=30.0, trust_env=False) as client:
+        return client.get(INFO_PATH).json()
+
+
+def open_policy(s: SimSettings) -> Any:
+    if s.protocol == "ws":
+        from bluevla.clients.ws_client import WebsocketPolicy
+
+        return WebsocketPolicy(s.url, timeout_s=s.timeout_s, ready_timeout_s=s.ready_timeout_s)
+    from bluevla.clients.http_client import HttpPolicy
+
+    return HttpPolicy(s.url, timeout_s=s.timeout_s, ready_timeout_s=s.ready_timeout_s)
+
+
+def latency_summary(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"mean": float("nan"), "p50": float("nan"), "p90": float("nan"), "p99": float("nan")}
+    a = np.asarray(values, dtype=np.float64)
+    return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
+            "p99": float(np.percentile(a, 99))}
+
+
+def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
+    """Drive the routes, write the files, return the summary."""
+    from tqdm import tqdm
+
+    from bluevla.clients.sim.episode import run_episode
+    from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
+    from bluevla.clients.sim.video import write_video
+
+    check_settings(s)
+    scenario = get_scenario(s.scenario)
+    info = service_info(s.url, s.ready_timeout_s)
+    image_size = info.get("image_size") or [512, 1024]
+    camera_hw = (int(image_size[0]), int(image_size[1]))
+    record_dir = (info.get("service") or {}).get("record_dir")
+    if s.record and not record_dir:
+        raise ValueError(f"--record: the service at {s.url} was started without --record DIR; nothing would be recorded")
+
+    out = Path(s.out)
+    out.mkdir(parents=True, exist_ok=True)
+    records, steps_all, summaries = [], [], []
+    policy = open_policy(s)
+    bar = tqdm(total=s.episodes, unit="route", desc=f"sim {s.scenario} {s.mode}", disable=not progress)
+    try:
+        with (out / "steps.jsonl").open("w") as steps_file:
+            for k in range(s.episodes):
+                episode = s.first_episode + k
+                rid = route_id(s.scenario, episode)
+                env = make_env(scenario, env_config(scenario, episode, camera_hw, duration_s=1e6))
+                try:
+                    def on_step(log: Any) -> None:
+                        bar.set_postfix(route=episode, frame=log.frame, v=f"{log.speed:.1f}",
+                                        done=f"{log.completion:.0f}%", lang=int(log.language), refresh=False)
+                        bar.refresh()
+
+                    result = run_episode(env, scenario, episode, seed=s.seed, mode=s.mode, route_id=rid,
+                                         infer=policy.infer, camera_hw=camera_hw, max_steps=s.max_steps,
+                                         record=s.record, video=s.video is not None and k == 0,
+                                         on_step=on_step if progress else None)
+                finally:
+                    env.close()
+                policy.reset()
+                records.append(result.result.record())
+                for step in result.steps:
+                    steps_file.write(json.dumps({"route_id": rid, "seed": s.seed, "mode": s.mode, **asdict(step)}) + "\n")
+                steps_all.extend(result.steps)
+                summaries.append({"route_id": rid, "status": result.result.status,
+                                  "score_composed": records[-1]["scores"]["score_composed"],
+                                  "score_route": records[-1]["scores"]["score_route"],
+                                  "frames": len(result.steps), "error": result.error})
+                if result.frames:
+                    from bluevla.clients.sim.scenarios import POLICY_HZ
+
+                    write_video(s.video, result.frames, fps=POLICY_HZ)
+                bar.update(1)
+    finally:
+        bar.close()
+        policy.close()
+
+    document = results_document(records)
+    write_json(out / "results.json", document)
+    features = Path(record_dir) if (s.record and record_dir) else None
+    write_json(out / "manifest.json", {"runs": [manifest_entry(s.mode, s.seed, out / "results.json", features, out)]})
+    if s.manifest is not None:
+        update_manifest(Path(s.manifest), manifest_entry(s.mode, s.seed, out / "results.json", features,
+                                                         Path(s.manifest).parent))
+    language = sum(st.language for st in steps_all)
+    summary = {
+        "scenario": s.scenario, "mode": s.mode, "seed": s.seed, "episodes": s.episodes, "url": s.url,
+        "protocol": s.protocol, "backbone": info.get("backbone"), "gate_kind": info.get("gate_kind"),
+        "threshold": info.get("threshold"), "frames": len(steps_all), "language_frames": language,
+        "activation_ratio": language / len(steps_all) if steps_all else 0.0,
+        "client_latency_ms": latency_summary([st.client_ms for st in steps_all]),
+        "server_latency_ms": latency_summary([st.server_ms for st in steps_all if np.isfinite(st.server_ms)]),
+        "server_request_ms": latency_summary(
+            [st.server_request_ms for st in steps_all if np.isfinite(st.server_request_ms)]),
+        "driving_score": document["driving score"], "success_rate": document["success rate"],
+        "routes": summaries,
+    }
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The console table printed after a run."""
+    lines = [f"{'route':<32} {'status':<40} {'RC %':>6} {'DS':>6} {'frames':>6}"]
+    for r in summary["routes"]:
+        lines.append(f"{r['route_id']:<32} {r['status']:<40} {r['score_route']:>6.1f} {r['score_composed']:>6.1f} "
+                     f"{r['frames']:>6d}")
+    lat = summary["client_latency_ms"]
+    lines.append(
+        f"mode {summary['mode']}: driving score {summary['driving_score']:.1f}, success rate "
+        f"{100 * summary['success_rate']:.0f}%, {summary['frames']} frames, language on "
+        f"{100 * summary['activation_ratio']:.0f}%, latency mean {lat['mean']:.0f} ms (p50 {lat['p50']:.0f}, "
+        f"p90 {lat['p90']:.0f})")
+    errors = [r["error"] for r in summary["routes"] if r.get("error")]
+    if errors:
+        lines.append(f"service errors on {len(errors)} route(s); first: {errors[0]}")
+    return "\n".join(lines)

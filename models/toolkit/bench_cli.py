@@ -1,0 +1,115 @@
+"""`bluevla bench-model`: in-process latency of every mode × strategy on the same synthetic frames.
+
+Reports median and p90 per (strategy, mode), tokens generated, and the ratios that matter:
+language/direct (what the gate saves per frame it sends direct) and reference/fused (what the shared prefill
+and the KV cache save). Ratios come from one run on the same frames, so machine noise mostly cancels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+MODES = ("direct", "language", "gate")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench-model", help="benchmark the policy in-process: modes × strategies on the same frames")
+    p.add_argument("--backbone", default="tiny", help="preset (tiny, simlingo-1b) or a backbone directory")
+    p.add_argument("--gate", default=None, help="gate .onnx (default: the embedded untrained gate)")
+    p.add_argument("--threshold", type=float, default=None)
+    p.add_argument("--frames", type=int, default=3, help="frames per (strategy, mode)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed frames first")
+    p.add_argument("--max-new-tokens", type=int, default=None, help="language budget (default: the preset's, 100)")
+    p.add_argument("--strategies", default="fused,reference", help="comma list of fused, reference")
+    p.add_argument("--seed", type=int, default=0, help="synthetic frame seed")
+    p.add_argument("--json", dest="json_out", default=None, help="write the results here")
+    p.set_defaults(func=run)
+
+
+def summarise(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms, dtype=float)
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "mean": float(a.mean()), "n": len(a)}
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from bluevla.models import load_policy
+    from bluevla.models.synthetic import synthetic_frames
+
+    if args.frames < 1:
+        raise ValueError("--frames must be at least 1")
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    for s in strategies:
+        if s not in ("fused", "reference"):
+            raise ValueError(f"--strategies: unknown strategy {s!r}")
+    t0 = time.perf_counter()
+    policy = load_policy(args.backbone, args.gate, args.threshold, max_new_tokens=args.max_new_tokens)
+    load_s = time.perf_counter() - t0
+    frames = synthetic_frames(args.frames + args.warmup, seed=args.seed)
+    warm, timed = frames[: args.warmup], frames[args.warmup :]
+    for f in warm:
+        policy.infer(f.image, f.speed, f.target_points, mode="language")
+
+    results: dict[str, dict] = {}
+    bar = tqdm(total=len(strategies) * len(MODES) * len(timed), desc="bench-model", file=sys.stderr)
+    for strategy in strategies:
+        for mode in MODES:
+            lat, tokens, stages, lang = [], [], [], 0
+            for f in timed:
+                d = policy.infer(f.image, f.speed, f.target_points, mode=mode, strategy=strategy)
+                lat.append(d.timings["total"])
+                tokens.append(d.generated_tokens)
+                stages.append(d.timings)
+                lang += d.language
+                bar.update()
+            results.setdefault(strategy, {})[mode] = {
+                "latency_ms": summarise(lat),
+                "tokens_mean": float(np.mean(tokens)),
+                "language_frames": lang,
+                "stage_ms_median": {k: float(np.median([s[k] for s in stages])) for k in stages[0]},
+            }
+    bar.close()
+
+    def med(strategy: str, mode: str) -> float:
+        return results[strategy][mode]["latency_ms"]["median"]
+
+    ratios: dict[str, float] = {}
+    for s in strategies:
+        ratios[f"{s}_language_over_direct"] = med(s, "language") / med(s, "direct")
+    if {"fused", "reference"} <= set(strategies):
+        for mode in MODES:
+            ratios[f"reference_over_fused_{mode}"] = med("reference", mode) / med("fused", mode)
+    report = {
+        "backbone": policy.cfg.name,
+        "parameters": policy.info()["parameters"],
+        "gate": policy.gate.info(),
+        "frames": len(timed),
+        "max_new_tokens": policy.max_new_tokens,
+        "load_seconds": load_s,
+        "results": results,
+        "ratios": ratios,
+    }
+    print(format_table(report))
+    if args.json_out:
+        Path(args.json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json_out).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def format_table(report: dict) -> str:
+    lines = [f"backbone {report['backbone']} ({report['parameters'] / 1e6:.1f}M params), "
+             f"{report['frames']} frames, ≤{report['max_new_tokens']} new tokens",
+             f"{'strategy':<10} {'mode':<9} {'median ms':>10} {'p90 ms':>9} {'tokens':>7}"]
+    for strategy, modes in report["results"].items():
+        for mode, r in modes.items():
+            lat = r["latency_ms"]
+            lines.append(f"{strategy:<10} {mode:<9} {lat['median']:>10.1f} {lat['p90']:>9.1f} {r['tokens_mean']:>7.1f}")
+    lines += [f"{k}: {v:.2f}×" for k, v in report["ratios"].items()]
+    return "\n".join(lines)

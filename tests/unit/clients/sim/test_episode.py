@@ -1,0 +1,125 @@
+"""`bluevla sim` on highway-env without the service: rendering, the control mapping, and a closed loop driven by a
+scripted agent that steers along the target points (so route geometry, controller and action signs are checked
+together; the service's part is the end-to-end test's)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+
+from bluevla.clients.controller import Control  # noqa: E402
+from bluevla.clients.sim.episode import control_to_action, fit_frame, run_episode  # noqa: E402
+from bluevla.clients.sim.route import to_ego_frame  # noqa: E402
+from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env, route_id  # noqa: E402
+
+CAMERA = (512, 1024)  # (H, W) SimLingo's front camera
+
+
+def _env(name, episode=0, **overrides):
+    scenario = SCENARIOS[name]
+    config = env_config(scenario, episode, CAMERA, duration_s=1e6)
+    config.update(overrides)
+    return scenario, make_env(scenario, config)
+
+
+@pytest.mark.parametrize("name", ["highway", "intersection", "merge", "roundabout"])
+def test_rendered_frames_are_camera_sized_and_not_black(name):
+    scenario, env = _env(name)
+    try:
+        env.reset(seed=0)
+        env.step(np.array([0.1, 0.0]))  # merge/roundabout: the continuous action passes their reward code
+        frame = env.render()
+    finally:
+        env.close()
+    assert frame.shape == (*CAMERA, 3) and frame.dtype == np.uint8
+    assert (frame.max(axis=2) > 30).mean() > 0.5  # road and background drawn, not SDL's black
+    assert frame.std() > 5  # lane markings and vehicles, not one flat colour
+
+
+def test_fit_frame_letterboxes_to_the_camera_size():
+    frame = np.full((150, 600, 3), 200, np.uint8)
+    fitted = fit_frame(frame, CAMERA)
+    assert fitted.shape == (*CAMERA, 3)
+    assert fitted[256, 512].tolist() == [200, 200, 200] and fitted[0, 0].tolist() == [0, 0, 0]
+    assert fit_frame(fitted, CAMERA) is fitted
+
+
+def test_control_mapping_brakes_to_a_stop_and_keeps_carlas_steer_sign():
+    dt = 0.2
+    brake = control_to_action(Control(0.3, 0.0, True, 0.0, 24, 10.0), speed=0.5, dt=dt)
+    assert brake[0] * 5.0 == pytest.approx(-0.5 / dt)  # only what stops the car, no reversing
+    full = control_to_action(Control(-2.0, 1.0, False, 10.0, 24, 0.0), speed=5.0, dt=dt)
+    assert full[0] == pytest.approx((3.0 - 0.3) / 5.0) and full[1] == -1.0
+
+    scenario, env = _env("highway", **{"vehicles_count": 0})
+    try:
+        env.reset(seed=0)
+        ego = env.unwrapped.vehicle
+        start, heading = ego.position.copy(), float(ego.heading)
+        for _ in range(5):
+            env.step(control_to_action(Control(0.2, 0.0, False, 25.0, 24, 20.0), ego.speed, dt))
+        moved = to_ego_frame(ego.position[None], start, heading)[0]
+    finally:
+        env.close()
+    assert moved[0] > 5 and moved[1] < -1.0  # steer > 0 (CARLA: right) went right: ego-frame y < 0
+
+
+def _target_follower(speed):
+    """A scripted agent: a path through the two target points and speed waypoints for a constant speed."""
+
+    def infer(obs):
+        tps = np.asarray(obs["target_points"], dtype=np.float64)
+        path = np.concatenate([[[0.0, 0.0]], tps])
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        s = np.arange(1.0, 21.0)
+        route = np.stack([np.interp(s, along, path[:, 0]), np.interp(s, along, path[:, 1])], axis=1)
+        speed_wps = np.stack([speed * 0.25 * np.arange(1, 11), np.zeros(10)], axis=1)
+        return {"route": route, "speed_wps": speed_wps, "gate_prob": 0.2, "language": False, "text": "",
+                "server_timing": {"total_ms": 0.0}}
+
+    return infer
+
+
+def test_a_target_point_follower_completes_the_left_turn():
+    scenario, env = _env("intersection", 0, initial_vehicle_count=0, spawn_probability=0.0)
+    try:
+        out = run_episode(env, scenario, 0, seed=0, mode="direct", route_id=route_id("intersection", 0),
+                          infer=_target_follower(7.0), camera_hw=CAMERA, max_steps=150)
+        heading = float(env.unwrapped.vehicle.heading)
+    finally:
+        env.close()
+    record = out.result.record()
+    assert record["status"] == "Completed", record
+    assert record["scores"]["score_route"] == 100.0
+    assert record["scenario_name"] == "NonSignalizedJunctionLeftTurn_0"
+    assert abs(abs(heading) - np.pi) < 0.3  # came in heading up the frame (-90°), leaves towards -x: a left turn
+    assert len(out.steps) == record["meta"]["steps"] and out.steps[0].frame == 0
+    assert record["meta"]["duration_game"] == pytest.approx(len(out.steps) / 5)
+
+
+def test_a_failing_service_ends_the_route_as_agent_crashed():
+    scenario, env = _env("highway", **{"vehicles_count": 0})
+
+    def broken(obs):
+        raise ConnectionError("service went away")
+
+    try:
+        out = run_episode(env, scenario, 0, seed=0, mode="gate", route_id="r", infer=broken, camera_hw=CAMERA)
+    finally:
+        env.close()
+    assert out.result.status == "Failed - Agent crashed" and "service went away" in out.error
+    assert out.result.record()["scores"]["score_route"] == 0.0
+
+
+def test_cli_names_the_bad_flag_and_the_missing_service(tmp_path, capsys):
+    from bluevla.service.cli import main
+
+    assert main(["sim", "--out", str(tmp_path), "--episodes", "0"]) == 2
+    assert "--episodes: must be >= 1" in capsys.readouterr().err
+    assert main(["sim", "--out", str(tmp_path), "--video", str(tmp_path / "a.avi")]) == 2
+    assert "--video" in capsys.readouterr().err
+    assert main(["sim", "--url", "http://127.0.0.1:1", "--out", str(tmp_path), "--ready-timeout", "0.3"]) == 1
+    assert "not ready" in capsys.readouterr().err
+    assert not (tmp_path / "results.json").exists()

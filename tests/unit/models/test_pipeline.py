@@ -1,0 +1,174 @@
+"""The shared prefill, the two decoders and the policy's branch, on the real tiny backbone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bluevla.models.decoders import generate_cached, generate_reference
+from bluevla.models.prefill import forward, fused_prefill, queries_after, reference_prefill
+from bluevla.models.prompt import prompt_embeddings, prompt_text
+from bluevla.models.synthetic import synthetic_frames
+from bluevla.models.types import Cancelled
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return synthetic_frames(1, seed=3)[0]
+
+
+@pytest.fixture(scope="module")
+def embeds(tiny_policy, frame):
+    """Prompt embeddings (T, d) of one synthetic frame."""
+    from bluevla.models.preprocess import preprocess
+
+    model = tiny_policy.model
+    tiles = preprocess(frame.image)
+    with torch.inference_mode():
+        image_tokens = model.image_features(torch.from_numpy(tiles.pixels))
+        ids = tiny_policy.prompts.ids(frame.speed, image_tokens.shape[0])
+        return prompt_embeddings(model, ids, image_tokens, torch.from_numpy(frame.target_points))
+
+
+def test_prompt_ids_equal_whole_string_encoding(tiny_policy):
+    tok = tiny_policy.model.tokenizer
+    for speed in (0.0, 7.25, 13.96):
+        whole = tok.encode(prompt_text(speed, 512), add_special_tokens=False).ids
+        assert tiny_policy.prompts.ids(speed, 512).tolist() == whole
+    assert prompt_text(13.96, 0).count("Current speed: 14.0 m/s.") == 1
+
+
+def test_one_pass_gives_gate_input_and_direct_action(tiny_policy, embeds):
+    model = tiny_policy.model
+    with torch.inference_mode():
+        fused = fused_prefill(model, embeds)
+        prompt_only = reference_prefill(model, embeds)
+        # prompt pass with a cache, then the queries through that cache: the two-pass way
+        from transformers import DynamicCache
+
+        cache = DynamicCache(config=model.language_model.config)
+        forward(model, embeds, cache)
+        two_pass_queries = queries_after(model, embeds[:0], cache)
+    assert fused.hidden.shape == (896,)
+    assert torch.allclose(fused.hidden, prompt_only.hidden, atol=1e-5), (fused.hidden - prompt_only.hidden).abs().max()
+    assert torch.allclose(fused.query_hidden, two_pass_queries, atol=1e-5)
+    # and the queries really change something: they are not the prompt's last state repeated
+    assert not torch.allclose(fused.query_hidden[0], fused.hidden, atol=1e-3)
+
+
+def test_cached_generation_matches_full_recompute(tiny_policy, embeds):
+    model = tiny_policy.model
+    with torch.inference_mode():
+        cached = generate_cached(model, fused_prefill(model, embeds), max_new_tokens=24)
+        reference = generate_reference(model, reference_prefill(model, embeds), max_new_tokens=24)
+    assert len(cached.token_ids) == 24
+    assert cached.token_ids == reference.token_ids
+    assert cached.text == reference.text
+    assert torch.allclose(cached.query_hidden, reference.query_hidden, atol=1e-4)
+
+
+def test_generation_stops_at_eos(tiny_policy, embeds):
+    model = tiny_policy.model
+    with torch.inference_mode():
+        first = int(torch.argmax(model.logits(reference_prefill(model, embeds).hidden)))
+    saved = model.eos_token_id
+    model.eos_token_id = first  # make the model's first choice the end of its turn
+    try:
+        with torch.inference_mode():
+            cached = generate_cached(model, fused_prefill(model, embeds), max_new_tokens=50)
+            reference = generate_reference(model, reference_prefill(model, embeds), max_new_tokens=50)
+    finally:
+        model.eos_token_id = saved
+    assert cached.token_ids == reference.token_ids == [first]
+
+
+def test_modes_and_threshold(tiny_policy, frame):
+    args = (frame.image, frame.speed, frame.target_points)
+    direct = tiny_policy.infer(*args, mode="direct")
+    language = tiny_policy.infer(*args, mode="language")
+    assert direct.text is None and not direct.language and direct.generated_tokens == 0
+    assert language.language and language.generated_tokens == tiny_policy.max_new_tokens and language.text
+    assert direct.gate_prob == pytest.approx(language.gate_prob, abs=1e-6)  # the gate runs in every mode
+    assert direct.route.shape == (20, 2) and direct.speed_wps.shape == (10, 2)
+    assert not np.allclose(direct.route, language.route)  # the text changes the action's context
+    gate = tiny_policy.gate
+    saved = gate.threshold
+    try:
+        gate.threshold = 0.0
+        assert tiny_policy.infer(*args).language
+        gate.threshold = 1.0 + 1e-6
+        assert not tiny_policy.infer(*args).language
+    finally:
+        gate.threshold = saved
+    for stage in ("preprocess", "vision", "prefill", "gate", "decode_language", "decode_action", "total"):
+        assert language.timings[stage] >= 0.0
+    assert language.timings["decode_language"] > direct.timings["decode_language"] == 0.0
+
+
+def test_reference_strategy_decides_the_same(tiny_policy, frame):
+    args = (frame.image, frame.speed, frame.target_points)
+    for mode in ("direct", "gate"):
+        fused = tiny_policy.infer(*args, mode=mode)
+        ref = tiny_policy.infer(*args, mode=mode, strategy="reference")
+        assert ref.strategy == "reference" and fused.language == ref.language
+        np.testing.assert_allclose(fused.route, ref.route, atol=1e-4)
+        np.testing.assert_allclose(fused.speed_wps, ref.speed_wps, atol=1e-4)
+
+
+def test_streaming_pieces_and_cancellation(tiny_policy, frame):
+    pieces, gates = [], []
+    d = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="language",
+                          on_token=pieces.append, on_gate=lambda p, lang: gates.append((p, lang)))
+    assert "".join(pieces) == d.text
+    assert gates == [(d.gate_prob, True)]
+    assert d.ttft_ms is not None and len(d.inter_token_ms) == d.generated_tokens - 1
+    count = []
+    with pytest.raises(Cancelled):
+        tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="language",
+                          on_token=count.append, cancelled=lambda: len(count) >= 5)
+    assert 5 <= len(count) < tiny_policy.max_new_tokens
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"speed": float("nan")}, "speed"),
+        ({"speed": "fast"}, "speed"),
+        ({"target_points": np.zeros((3, 2))}, "target_points"),
+        ({"target_points": np.array([[np.inf, 0], [1, 1]])}, "target_points"),
+        ({"mode": "sometimes"}, "mode"),
+        ({"image": np.zeros((10, 10), np.uint8)}, "image"),
+        ({"image": np.zeros((10, 10, 3), np.float32)}, "image"),
+        ({"image": b"not an image"}, "image"),
+    ],
+)
+def test_bad_inputs_name_the_field(tiny_policy, frame, kwargs, field):
+    args = {"image": frame.image, "speed": frame.speed, "target_points": frame.target_points, "mode": "direct"}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=f"^{field}:"):
+        tiny_policy.infer(**args)
+
+
+def test_device_is_reported_and_checked(tiny_policy):
+    assert tiny_policy.info()["device"] == "cpu"  # this machine has no GPU: auto → cpu
+    from bluevla.models import load_policy
+
+    with pytest.raises(ValueError, match="^device:"):
+        load_policy("tiny", gate_kind="never", device="warp-drive")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: the GPU path is not tested")
+def test_cuda_policy_decides_like_the_cpu_one(tiny_policy, frame):
+    from bluevla.models import load_policy
+
+    gpu = load_policy("tiny", gate_kind="never", device="cuda")
+    assert gpu.info()["device"].startswith("cuda")
+    a = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    b = gpu.infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    np.testing.assert_allclose(a.route, b.route, atol=1e-3)
+    np.testing.assert_allclose(a.hidden, b.hidden, atol=1e-3)
+    # greedy text may part ways where two logits tie within GPU rounding; the branch itself must run
+    spoken = gpu.infer(frame.image, frame.speed, frame.target_points, mode="language")
+    assert spoken.language and spoken.generated_tokens == gpu.max_new_tokens and spoken.route.shape == (20, 2)

@@ -1,0 +1,145 @@
+"""Gate training on synthetic features with known labels: route-disjoint split, separation, seeding, export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bluevla.models.features import FeatureRecorder
+from bluevla.models.toolkit.gate_train import TrainConfig, TrainingData, load_features_with_labels, split_routes, train_gate
+from bluevla.service.cli import main
+
+D = 896
+
+
+def clusters(n_routes: int = 40, frames: int = 20, shift: float = 0.08, seed: int = 0) -> TrainingData:
+    """Two Gaussian clusters in 896-d, one per route label; half the routes positive (means ±shift per dim:
+    centres 2·shift·√d ≈ 4.8 σ apart, so a linear direction separates them, but no single dimension does)."""
+    rng = np.random.default_rng(seed)
+    direction = rng.choice([-1.0, 1.0], D)
+    hidden, label, route = [], [], []
+    for r in range(n_routes):
+        y = float(r % 2)
+        hidden.append(rng.standard_normal((frames, D)) + (2 * y - 1) * shift * direction)
+        label += [y] * frames
+        route += [f"route_{r:03d}"] * frames
+    return TrainingData(np.concatenate(hidden).astype(np.float32), np.asarray(label, np.float32), np.asarray(route))
+
+
+FAST = TrainConfig(epochs=15, batch_size=128, val_fraction=0.25, seed=0)
+
+
+def test_split_is_route_disjoint_and_stratified():
+    data = clusters()
+    train, val = split_routes(data.route_id, data.label, 0.25, seed=0)
+    assert not set(train) & set(val) and len(train) + len(val) == 40 and len(val) == 10
+    val_labels = {data.label[data.route_id == r][0] for r in val}
+    assert val_labels == {0.0, 1.0}
+    assert split_routes(data.route_id, data.label, 0.25, seed=0) == (train, val)
+    assert split_routes(data.route_id, data.label, 0.0, seed=0)[1] == []
+
+
+@pytest.fixture(scope="module")
+def trained():
+    return train_gate(clusters(), FAST, progress=False)
+
+
+def test_training_separates_clusters_on_held_out_routes(trained):
+    result, threshold = trained
+    assert threshold == 0.66
+    assert result.val_metrics["auc"] > 0.9
+    assert result.val_metrics["n"] == 10 * 20 and not set(result.val_routes) & set(result.train_routes)
+    assert result.losses[-1] < result.losses[0]
+    # a gate from shuffled labels does not separate held-out routes: the AUC above is not an artefact
+    data = clusters()
+    shuffled = TrainingData(data.hidden, np.random.default_rng(5).permutation(data.label), data.route_id)
+    noise, _ = train_gate(shuffled, FAST, progress=False)
+    assert noise.val_metrics["auc"] < 0.8
+
+
+def test_training_is_seeded():
+    data = clusters(n_routes=8, frames=10)
+    config = TrainConfig(epochs=3, batch_size=16, val_fraction=0.25, seed=4)
+    a, _ = train_gate(data, config, progress=False)
+    b, _ = train_gate(data, config, progress=False)
+    assert a.losses == b.losses and np.array_equal(a.val_probs, b.val_probs)
+
+
+def test_threshold_chosen_on_validation(trained):
+    data = clusters()
+    _, by_ratio = train_gate(data, FAST, progress=False, target_ratio=0.3)
+    result, by_f1 = train_gate(data, FAST, progress=False, choose_threshold="f1")
+    assert result.val_metrics["f1"] >= 0.9 and 0.0 < by_f1 < 1.0
+    probs = trained[0].val_probs  # same seed, same data: the same model as the one the ratio was chosen on
+    assert abs(np.mean(probs >= by_ratio) - 0.3) <= 1 / len(probs)
+    with pytest.raises(ValueError, match="held-out routes"):
+        train_gate(data, TrainConfig(epochs=1, val_fraction=0.0), progress=False, choose_threshold="f1")
+
+
+def test_features_directory_with_route_labels(tmp_path):
+    data = clusters(n_routes=6, frames=5)
+    with FeatureRecorder(tmp_path, shard_rows=16) as recorder:
+        for h, r in zip(data.hidden, data.route_id):
+            recorder.write(h, {"route_id": str(r)})
+    labels = {f"route_{r:03d}": r % 2 for r in range(5)}  # route_005 unlabelled: left out
+    (tmp_path / "labels.json").write_text(json.dumps(labels))
+    loaded = load_features_with_labels(tmp_path)
+    assert len(loaded.label) == 25 and "route_005" not in set(loaded.route_id)
+    np.testing.assert_array_equal(loaded.hidden, data.hidden[:25])
+    np.testing.assert_array_equal(loaded.label, data.label[:25])
+
+
+def test_train_cli_writes_checked_gate_and_report(tmp_path):
+    data = clusters()
+    npz = tmp_path / "frames.npz"
+    np.savez(npz, hidden=data.hidden, label=data.label, route_id=data.route_id)
+    out, report_path = tmp_path / "gate.onnx", tmp_path / "train.json"
+    argv = ["gate", "train", "--features", str(npz), "--out", str(out), "--epochs", "15", "--batch-size", "128",
+            "--val-fraction", "0.25", "--json", str(report_path), "--no-progress"]
+    assert main(argv) == 0
+    report = json.loads(report_path.read_text())
+    assert report["val"]["auc"] > 0.9 and report["config"]["weight_decay"] == 0.05 and report["threshold"] == 0.66
+    from bluevla.models.gate import load_onnx_gate
+
+    gate = load_onnx_gate(out)
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["source"]["type"] == "trained" and gate.sha256 == report["gate"]["sha256"]
+    held_out = np.isin(data.route_id, report["val_routes"])
+    from bluevla.models.toolkit.gate_metrics import roc_auc
+
+    assert roc_auc(data.label[held_out], gate.probabilities(data.hidden[held_out])) == pytest.approx(
+        report["val"]["auc"], abs=1e-6
+    )
+    np.savez(tmp_path / "bad.npz", hidden=data.hidden)
+    assert main(["gate", "train", "--features", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "x.onnx")]) == 2
+
+
+def test_train_cli_from_outcome_manifest(tmp_path):
+    """Recorded features + closed-loop outcomes → labels (bluevla.models.toolkit.labels) → gate: the labelled routes separate."""
+    from outcome_builders import record, write_manifest, write_results
+
+    rng = np.random.default_rng(0)
+    direction = rng.choice([-1.0, 1.0], D)
+    helpful = {r for r in range(12) if r % 2 == 0}  # language succeeds, direct collides; others: both succeed
+    runs = []
+    for mode in ("language", "direct"):
+        for seed in (0, 1):
+            records, folder = [], tmp_path / f"features_{mode}_{seed}"
+            with FeatureRecorder(folder) as recorder:
+                for r in range(12):
+                    records.append(record(f"RouteScenario_{r}_rep0", success=mode == "language" or r not in helpful))
+                    for frame in range(15):  # hidden states carry the route's kind, as a backbone's would
+                        h = rng.standard_normal(D) + (0.08 if r in helpful else -0.08) * direction
+                        recorder.write(h.astype(np.float32), {
+                            "route_id": f"RouteScenario_{r}_rep0", "seed": seed, "frame": frame, "mode": mode,
+                            "x": 0.7 * frame, "y": -2.5, "yaw": 0.0, "speed": 5.0, "acceleration": 0.0})
+            write_results(tmp_path / f"{mode}_{seed}.json", records)
+            runs.append({"mode": mode, "seed": seed, "results": f"{mode}_{seed}.json", "features": folder.name})
+    manifest = write_manifest(tmp_path / "manifest.json", runs)
+    report_path = tmp_path / "report.json"
+    assert main(["gate", "train", "--manifest", str(manifest), "--out", str(tmp_path / "g.onnx"), "--epochs", "15",
+                 "--batch-size", "128", "--val-fraction", "0.34", "--json", str(report_path), "--no-progress"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["val"]["positives"] > 0 and report["val"]["auc"] > 0.9
