@@ -25,7 +25,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 PROTOCOL_VERSION = "1"
-MODES: tuple[str, ...] = ("gate", "language", "direct")
+Mode = Literal["gate", "language", "direct"]  # what the client asks for; "gate" lets the gate decide
+Branch = Literal["language", "direct"]  # what the server ran
+MODES: tuple[Mode, ...] = ("gate", "language", "direct")
+DEFAULT_THRESHOLD = 0.66  # BLUE's released gate threshold θ: language when p >= θ
 CONTENT_TYPE_JSON = "application/json"
 CONTENT_TYPE_MSGPACK = "application/msgpack"
 MSGPACK_CONTENT_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
@@ -55,6 +58,11 @@ def error_to_wire(
 ) -> dict[str, Any]:
     """The error body every endpoint uses (HTTP JSON body, WebSocket text frame, SSE `error` event)."""
     return {"error": {"kind": kind, "message": message, "field": field, "status": status, "request_id": request_id}}
+
+
+def branch_name(language: bool) -> Branch:
+    """The branch a frame ran, as metrics labels, recordings and replies spell it."""
+    return "language" if language else "direct"
 
 
 # ---------------------------------------------------------------- msgpack-numpy (openpi's encoding)
@@ -343,7 +351,7 @@ def result_to_wire(
         "text": decision.text or "",
         "gate_prob": float(decision.gate_prob),
         "language": bool(decision.language),
-        "branch": "language" if decision.language else "direct",
+        "branch": branch_name(decision.language),
         "mode": str(decision.mode),
         "generated_tokens": int(decision.generated_tokens),
         "server_timing": timing,
