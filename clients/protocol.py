@@ -334,17 +334,17 @@ def result_to_wire(
     decision: Any,
     request_id: str,
     *,
+    server_timing: Mapping[str, float],
     binary: bool = True,
-    server_timing: Mapping[str, float] | None = None,
     route_id: str | None = None,
     frame: int | None = None,
 ) -> dict[str, Any]:
-    """A `bluevla.models.types.Decision` → reply dict. Arrays stay float32 ndarrays for msgpack, lists for JSON.
-    `server_timing` is ms per stage (`<stage>_ms`), `total_ms` and `queue_ms`; by default the policy's timings."""
+    """A decision (`bluevla.models.types.Decision`: route, speed_wps, text, gate_prob, branch, mode,
+    generated_tokens) → reply dict. Arrays stay float32 ndarrays for msgpack, lists for JSON.
+    `server_timing` is ms per stage (`<stage>_ms`), `total_ms`, `queue_ms` and `request_ms`."""
     route = np.asarray(decision.route, dtype=np.float32)
     speed_wps = np.asarray(decision.speed_wps, dtype=np.float32)
-    timing = dict(server_timing) if server_timing is not None else {
-        f"{k}_ms": float(v) for k, v in decision.timings.items()}
+    timing = dict(server_timing)
     reply: dict[str, Any] = {
         "route": route if binary else route.tolist(),
         "speed_wps": speed_wps if binary else speed_wps.tolist(),
@@ -405,7 +405,10 @@ class ServerMetadata(BaseModel):
     image_size: list[int]  # [H, W] the camera frame the backbone expects
     gate_kind: str
     gate_sha256: str | None
+    gate_untrained: bool = False
     threshold: float
     hidden_size: int
+    num_image_tokens: int | None = None  # image tokens in the prompt for a frame of image_size
+    max_body_bytes: int | None = None  # request body / WebSocket message limit
     modes: list[str] = Field(default_factory=lambda: list(MODES))
     version: str = ""

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
-from pathlib import Path  # noqa: E402
-from typing import TYPE_CHECKING  # noqa: E402
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from bluevla.models.policy import Policy
+
+__version__ = "0.1.0"
+STRATEGIES = ("fused", "reference")
 
 
 def load_policy(
@@ -21,6 +22,7 @@ def load_policy(
     max_new_tokens: int | None = None,
     calibration_frames: int | None = None,
     device: str = "auto",
+    strategy: str = "fused",
     **gate_params,
 ) -> "Policy":
     """A ready policy: backbone (preset name or directory) + gate (ONNX file, a baseline kind, or the default).
@@ -28,6 +30,7 @@ def load_policy(
     With `gate_kind="mlp"` and no `gate`, the embedded default gate is built: untrained, its threshold
     calibrated so about 20% of synthetic road frames take language (unless `threshold` is given).
     `device`: "auto" (CUDA when available, else CPU), "cpu", "cuda", "cuda:1", ….
+    `strategy`: "fused" (bluevla's) or "reference" (SimLingo/BLUE's code path, for benchmarks).
     """
     import torch
 
@@ -35,7 +38,10 @@ def load_policy(
     from bluevla.models.default_gate import default_gate
     from bluevla.models.gate import load_onnx_gate
     from bluevla.models.policy import Policy
+    from bluevla.models.reference import ReferencePolicy
 
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy: must be one of {list(STRATEGIES)}, got {strategy!r}")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     try:
@@ -64,4 +70,5 @@ def load_policy(
             gate_params["threshold"] = threshold
         gate_params.setdefault("seed", seed)
         gate_obj = make_baseline_gate(gate_kind, **gate_params)
-    return Policy(model, gate_obj, max_new_tokens=max_new_tokens)
+    cls = Policy if strategy == "fused" else ReferencePolicy
+    return cls(model, gate_obj, max_new_tokens=max_new_tokens)

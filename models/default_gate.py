@@ -17,12 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bluevla.models.gate import OnnxGate, load_onnx_gate
-from bluevla.models.toolkit.gate_export import GateMLP, export_gate
+from bluevla.models.gate import OnnxGate, load_onnx_gate, save_gate_file
+from bluevla.models.gate_mlp import GateMLP, check_parity, mlp_onnx_bytes
+from bluevla.models.types import Frame, GateInfo
 
 TARGET_ACTIVATION = 0.20
 CALIBRATION_SEED = 1234
-CALIBRATION_VERSION = 1  # bump when the calibration recipe changes: old cache entries are then ignored
+CALIBRATION_VERSION = 2  # bump when the calibration recipe changes: old cache entries are then ignored
 
 
 def default_gate_module(hidden_size: int, seed: int = 0) -> GateMLP:
@@ -38,8 +39,8 @@ class _NoGate:
     def probability(self, hidden, ctx) -> float:
         return 0.0
 
-    def info(self) -> dict:
-        return {"kind": self.kind}
+    def info(self) -> GateInfo:
+        return GateInfo(kind=self.kind, threshold=self.threshold, untrained=True)
 
 
 def calibration_frames(n_frames: int) -> list:
@@ -54,11 +55,11 @@ def calibration_hidden_states(model, n_frames: int, frames: list | None = None) 
 
     policy = Policy(model, _NoGate())
     frames = frames if frames is not None else calibration_frames(n_frames)
-    return np.stack([policy.infer(f.image, f.speed, f.target_points, mode="direct").hidden for f in frames])
+    return np.stack([policy.infer(Frame(f.image, f.speed, f.target_points, mode="direct")).hidden for f in frames])
 
 
 def build_default_gate(hidden: np.ndarray, *, seed: int = 0, cache_dir: str | Path | None = None) -> OnnxGate:
-    """Export the seeded MLP through the checked ONNX path, threshold at the (1 − 20%) quantile of `hidden`."""
+    """The seeded MLP as a checked ONNX file, threshold at the (1 − 20%) quantile of its p on `hidden`."""
     module = default_gate_module(hidden.shape[1], seed)
     with torch.no_grad():
         probs = module(torch.from_numpy(hidden.astype(np.float32))).numpy()
@@ -73,7 +74,11 @@ def build_default_gate(hidden: np.ndarray, *, seed: int = 0, cache_dir: str | Pa
     }
     directory = Path(cache_dir) if cache_dir else Path(tempfile.mkdtemp(prefix="bluevla-gate-"))
     out = directory / "default_gate.onnx"
-    export_gate(module, out, threshold=threshold, source=source, check_inputs=hidden, extra={"untrained": True})
+    blob = mlp_onnx_bytes(module)
+    diff = check_parity(module, blob, hidden, threshold)
+    save_gate_file(out, blob, {"format": "bluevla-gate/1", "kind": "mlp", "hidden_size": module.input_dim,
+                               "threshold": threshold, "untrained": True, "parity_max_abs_diff": diff,
+                               "source": source})
     return load_onnx_gate(out)
 
 

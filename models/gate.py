@@ -2,21 +2,27 @@
 
 A gate maps the prefill's hidden state at the last prompt token (d,) to a probability p; the frame takes
 the language branch iff p >= threshold. Baseline gates (kinematic, constant, random) live in gate_baselines.
+A gate file is GATE.onnx with GATE.json beside it (threshold, provenance, the ONNX file's sha256).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from bluevla.models.toolkit.gate_export import ONNX_INPUT, ONNX_OUTPUT, metadata_path, sha256_file
-from bluevla.models.types import EgoState
+from bluevla.clients.protocol import DEFAULT_THRESHOLD
+from bluevla.models.types import EgoState, GateInfo
 
-DEFAULT_THRESHOLD = 0.66  # BLUE's released threshold
+ONNX_INPUT = "hidden"  # [B, d] float32
+ONNX_OUTPUT = "prob"  # [B] float32
+
 
 
 @dataclass(frozen=True)
@@ -36,7 +42,7 @@ class Gate(Protocol):
 
     def probability(self, hidden: np.ndarray, ctx: GateContext) -> float: ...
 
-    def info(self) -> dict[str, Any]: ...
+    def info(self) -> GateInfo: ...
 
 
 class OnnxGate:
@@ -78,16 +84,45 @@ class OnnxGate:
     def probability(self, hidden: np.ndarray, ctx: GateContext) -> float:
         return float(self.probabilities(hidden.reshape(1, -1))[0])
 
-    def info(self) -> dict[str, Any]:
-        return {
-            "kind": self.kind,
-            "sha256": self.sha256,
-            "threshold": self.threshold,
-            "hidden_size": self.hidden_size,
-            "untrained": self.untrained,
-            "provider": self.provider,
-            "source": self.meta.get("source", {}),
-        }
+    def info(self) -> GateInfo:
+        return GateInfo(kind=self.kind, threshold=self.threshold, sha256=self.sha256, hidden_size=self.hidden_size,
+                        untrained=self.untrained, provider=self.provider, source=dict(self.meta.get("source", {})))
+
+
+def sha256_file(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def metadata_path(onnx_path: str | Path) -> Path:
+    """GATE.onnx → GATE.json."""
+    return Path(onnx_path).with_suffix(".json")
+
+
+def save_gate_file(path: str | Path, onnx_bytes: bytes, meta: dict[str, Any]) -> dict[str, Any]:
+    """Write GATE.onnx and GATE.json (meta + the ONNX sha256) atomically, each file complete or absent."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {**meta, "sha256": hashlib.sha256(onnx_bytes).hexdigest()}
+    _atomic_write(path, onnx_bytes)
+    _atomic_write(metadata_path(path), (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())
+    return meta
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def load_onnx_gate(path: str | Path, *, threshold: float | None = None) -> OnnxGate:

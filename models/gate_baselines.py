@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from bluevla.models.gate import GateContext
+from bluevla.models.types import GateInfo
 
 BASELINE_KINDS = ("random", "speed", "acceleration", "steering", "always", "never")
 KINEMATIC_KINDS = ("speed", "acceleration", "steering")
@@ -60,7 +61,7 @@ class ConstantGate:
     def probability(self, hidden: np.ndarray, ctx: GateContext) -> float:
         return 1.0 if self.kind == "always" else 0.0
 
-    def info(self) -> dict[str, Any]:
+    def info(self) -> GateInfo:
         return _info(self, {"language": "every frame" if self.kind == "always" else "never"})
 
 
@@ -89,7 +90,7 @@ class RandomGate:
         with self._lock:  # the generator is shared by concurrent requests
             return float(self._rng.random())
 
-    def info(self) -> dict[str, Any]:
+    def info(self) -> GateInfo:
         return _info(self, {"rate": self.rate, "seed": self.seed})
 
 
@@ -126,20 +127,13 @@ class KinematicGate:
         z = margin / self.scale
         return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
 
-    def info(self) -> dict[str, Any]:
+    def info(self) -> GateInfo:
         rule = f"{self.kind} {'<=' if self.below else '>='} {self.feature_threshold} {FEATURE_UNITS[self.kind]}"
         return _info(self, {"feature_threshold": self.feature_threshold, "scale": self.scale, "rule": rule})
 
 
-def _info(gate: Any, extra: dict[str, Any]) -> dict[str, Any]:
-    return {
-        "kind": gate.kind,
-        "sha256": None,
-        "threshold": gate.threshold,
-        "hidden_size": None,
-        "untrained": False,
-        "source": {"type": "baseline", **extra},
-    }
+def _info(gate: Any, extra: dict[str, Any]) -> GateInfo:
+    return GateInfo(kind=gate.kind, threshold=gate.threshold, source={"type": "baseline", **extra})
 
 
 def make_baseline_gate(kind: str, **params: Any) -> Any:

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from bluevla.clients.protocol import MAX_IMAGE_SIDE
+
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-MAX_IMAGE_SIDE = 8192  # pixels: refuse decompression bombs before decoding
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,8 @@ class Tiles:
 
 
 def decode_image(image: np.ndarray | bytes | bytearray | memoryview) -> np.ndarray:
-    """RGB uint8 (H, W, 3) from an array or JPEG/PNG bytes; ValueError('image: …') otherwise."""
+    """RGB uint8 (H, W, 3) from JPEG/PNG bytes (size checked from the header, before decoding); an array
+    passes through as it is (its dtype and shape were checked at the wire, or by `Frame`)."""
     if isinstance(image, (bytes, bytearray, memoryview)):
         try:
             with Image.open(io.BytesIO(bytes(image))) as img:
@@ -37,14 +39,6 @@ def decode_image(image: np.ndarray | bytes | bytearray | memoryview) -> np.ndarr
         except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as exc:
             raise ValueError(f"image: bytes do not decode as JPEG or PNG ({exc})") from exc
         return array
-    if not isinstance(image, np.ndarray):
-        raise ValueError(f"image: expected a uint8 array or JPEG/PNG bytes, got {type(image).__name__}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"image: dtype must be uint8, got {image.dtype}")
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image: shape must be (H, W, 3), got {tuple(image.shape)}")
-    if min(image.shape[:2]) < 2 or max(image.shape[:2]) > MAX_IMAGE_SIDE:
-        raise ValueError(f"image: size {image.shape[1]}×{image.shape[0]} is outside 2…{MAX_IMAGE_SIDE} px")
     return image
 
 

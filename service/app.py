@@ -6,12 +6,11 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from contextlib import asynccontextmanager
-from typing import Any
-
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from bluevla.clients.protocol import MODES, PROTOCOL_VERSION, error_to_wire
+from bluevla.clients.protocol import ServerMetadata, error_to_wire
+from bluevla.models.types import Policy
 from bluevla.service.metrics import ServiceMetrics
 from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker
@@ -31,40 +30,42 @@ class ServiceState:
     def ready(self) -> bool:
         return self.worker is not None and self.worker.ready.is_set()
 
-    def metadata(self) -> dict[str, Any]:
+    def metadata(self) -> ServerMetadata:
         """openpi's on-connect metadata dict; also the core of /v1/info. Only valid once ready."""
         info = self.worker.info
-        gate = info.get("gate", {})
-        return {
-            "server": "bluevla",
-            "protocol_version": PROTOCOL_VERSION,
-            "version": info.get("version", ""),
-            "backbone": info.get("backbone"),
-            "image_size": list(info.get("image_size", [])),  # [H, W] camera frame the backbone expects
-            "hidden_size": info.get("hidden_size"),
-            "num_image_tokens": info.get("num_image_tokens"),
-            "gate_kind": gate.get("kind"),
-            "gate_sha256": gate.get("sha256"),
-            "gate_untrained": gate.get("untrained"),
-            "threshold": float(info.get("threshold", gate.get("threshold", 0.0))),
-            "modes": list(MODES),
-            "max_body_bytes": self.settings.max_body_bytes,
-        }
+        return ServerMetadata(
+            version=info.version, backbone=info.backbone, image_size=list(info.image_size),
+            hidden_size=info.hidden_size, num_image_tokens=info.num_image_tokens, gate_kind=info.gate.kind,
+            gate_sha256=info.gate.sha256, gate_untrained=info.gate.untrained, threshold=info.threshold,
+            max_body_bytes=self.settings.max_body_bytes,
+        )
 
 
-def _policy_loader(settings: Settings) -> Callable[[], Any]:
-    def load() -> Any:
+def _policy_loader(settings: Settings, metrics: ServiceMetrics) -> Callable[[], Policy]:
+    def load() -> Policy:
         from bluevla.models import load_policy  # heavy (torch): only in the worker thread
 
-        return load_policy(backbone=settings.backbone, gate=settings.gate, threshold=settings.threshold,
-                           gate_kind=settings.gate_kind, seed=settings.seed, device=settings.device)
+        policy: Policy = load_policy(backbone=settings.backbone, gate=settings.gate, threshold=settings.threshold,
+                                     gate_kind=settings.gate_kind, seed=settings.seed, device=settings.device)
+        return with_recording(policy, settings, metrics)
 
     return load
 
 
+def with_recording(policy: Policy, settings: Settings, metrics: ServiceMetrics) -> Policy:
+    """`policy`, wrapped to record gate features when the server was started with --record DIR."""
+    if settings.record is None:
+        return policy
+    from bluevla.models.features import FeatureRecorder
+    from bluevla.models.recording import RecordingPolicy
+
+    return RecordingPolicy(policy, FeatureRecorder(settings.record), record_all=settings.record_mode == "all",
+                           on_error=lambda: metrics.error("record"))
+
+
 def create_app(
     settings: Settings | None = None,
-    policy: Any = None,
+    policy: Policy | None = None,
     *,
     on_failure: Callable[[BaseException], None] | None = None,
 ) -> FastAPI:
@@ -76,14 +77,12 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        recorder = None
-        if settings.record is not None:
-            from bluevla.models.features import FeatureRecorder
-
-            recorder = FeatureRecorder(settings.record)
-        worker = InferenceWorker(metrics, settings.queue_size, recorder, record_all=settings.record_mode == "all")
+        worker = InferenceWorker(metrics, settings.queue_size)
         state.worker = worker
-        worker.start((lambda: policy) if policy is not None else _policy_loader(settings), on_failure)
+        given = policy
+        load = (lambda: with_recording(given, settings, metrics)) if given is not None else _policy_loader(
+            settings, metrics)
+        worker.start(load, on_failure)
         try:
             yield
         finally:

@@ -19,6 +19,9 @@ COMMAND_MODULES = (
     "bluevla.clients.sim.cli",  # sim
     "bluevla.clients.loadtest.cli",  # loadtest
 )
+# The install extra each command needs (pyproject.toml); the base install is the client library alone.
+EXTRA_OF = {"serve": "serve", "bench-model": "toolkit", "gate": "toolkit", "analyze": "toolkit", "sim": "sim",
+            "loadtest": "loadtest"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +48,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:
+        if not exc.name or exc.name.split(".")[0] == "bluevla":
+            raise
+        extra = EXTRA_OF.get(args.command, "serve")
+        print(f"bluevla {args.command}: error: {exc.name} is not installed; this command needs the '{extra}' "
+              f"extra: pip install 'bluevla[{extra}]'", file=sys.stderr)
+        return 2
     except (FileNotFoundError, ValueError) as exc:  # user errors: one line naming the file or flag
         print(f"bluevla {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -11,11 +11,9 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from typing import Any
-
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
-from bluevla.models.types import STAGES
+from bluevla.models.types import STAGES, Decision
 
 # end-to-end request seconds: dense below 200 ms, sparse up to 10 s
 REQUEST_BUCKETS = (0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.075, 0.1, 0.125, 0.15, 0.175, 0.2,
@@ -24,7 +22,7 @@ STAGE_BUCKETS = (0.0001, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.02, 0.05, 0.1, 0.
 TOKEN_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
 TTFT_BUCKETS = (0.01, 0.02, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
 PROBABILITY_BUCKETS = tuple(round(0.05 * i, 2) for i in range(1, 21))  # 0.05 … 1.0
-BRANCHES = ("language", "direct")
+BRANCHES = ("language", "direct")  # the values of protocol.Branch
 
 
 class ServiceMetrics:
@@ -81,16 +79,15 @@ class ServiceMetrics:
         self.model_info.clear()
         self.model_info.labels(preset=preset, gate_sha256=gate_sha256 or "", threshold=repr(float(threshold))).set(1)
 
-    def observe_frame(self, decision: Any, request_seconds: float) -> None:
-        """One answered frame: `decision` is a bluevla.models.types.Decision (timings in ms)."""
-        branch = "language" if decision.language else "direct"
-        self.frames.labels(branch=branch).inc()
-        self.request_duration.labels(branch=branch).observe(request_seconds)
+    def observe_frame(self, decision: Decision, request_seconds: float) -> None:
+        """One answered frame (its stage timings in ms)."""
+        self.frames.labels(branch=decision.branch).inc()
+        self.request_duration.labels(branch=decision.branch).observe(request_seconds)
+        timings = decision.timings.as_dict()
         for stage in STAGES:
-            ms = decision.timings.get(stage)
-            if ms is None or (stage == "decode_language" and not decision.language):
+            if stage == "decode_language" and not decision.language:
                 continue
-            self.stage_duration.labels(stage=stage).observe(ms / 1000.0)
+            self.stage_duration.labels(stage=stage).observe(timings[stage] / 1000.0)
         self.gate_probability.observe(float(decision.gate_prob))
         if decision.generated_tokens:
             self.generated_tokens.inc(decision.generated_tokens)

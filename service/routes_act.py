@@ -12,16 +12,16 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 
-from bluevla.clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, packb
-from bluevla.service.frames import (
+from bluevla.clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, branch_name, packb
+from bluevla.service.transport import (
     ClientGone,
     body_is_msgpack,
     build_reply,
     check_size,
     describe_error,
     parse_body,
-    record_frame,
     request_id,
+    to_frame,
     wait_for_job,
 )
 from bluevla.service.worker import Job
@@ -73,7 +73,7 @@ async def act(request: Request) -> Response:
         body = await _read_body(request, state.settings.max_body_bytes)
         obs = parse_body(body, binary=binary, record_enabled=state.settings.record is not None)
         loop = asyncio.get_running_loop()
-        job = Job(obs, loop, request_id=rid, received=received, events=asyncio.Queue() if stream else None)
+        job = Job(to_frame(obs, rid), loop, request_id=rid, received=received, events=asyncio.Queue() if stream else None)
         state.worker.submit(job)
         if stream:
             return await _stream(state, request, job)
@@ -82,7 +82,7 @@ async def act(request: Request) -> Response:
         return Response(status_code=499)  # nobody is listening; the status only shows in the access log
     except Exception as exc:  # noqa: BLE001 - every failure becomes a counted JSON error
         return _error_response(state, exc, rid)
-    record_frame(state, job, decision)
+    state.metrics.observe_frame(decision, job.elapsed_s())
     reply = build_reply(job, decision, binary=binary)
     headers = {"X-Request-ID": rid}
     if binary:
@@ -118,8 +118,8 @@ async def _stream(state: Any, request: Request, job: Job) -> Response:
         try:
             _, prob, language = first
             yield _sse("gate", {"gate_prob": prob, "language": language,
-                                "branch": "language" if language else "direct", "mode": job.obs.mode,
-                                "threshold": state.worker.info.get("threshold"), "request_id": job.request_id})
+                                "branch": branch_name(language), "mode": job.frame.mode,
+                                "threshold": state.worker.info.threshold, "request_id": job.request_id})
             while (event := await job.events.get())[0] != "done":
                 if event[0] == "token":
                     yield _sse("text", {"piece": event[1]})
@@ -130,7 +130,7 @@ async def _stream(state: Any, request: Request, job: Job) -> Response:
                 _, body, _ = describe_error(state, exc, job.request_id)
                 yield _sse("error", body)
                 return
-            record_frame(state, job, decision)
+            state.metrics.observe_frame(decision, job.elapsed_s())
             yield _sse("action", build_reply(job, decision, binary=False))
         finally:
             if not finished:  # the client went away mid-stream: stop generating for it

@@ -45,12 +45,13 @@ async def info(request: Request) -> JSONResponse:
         return JSONResponse(error_to_wire("not_ready", "the policy is still loading or warming up", status=503),
                             status_code=503, headers={"Retry-After": str(state.settings.retry_after_s)})
     s = state.settings
+    recorded = getattr(state.worker.policy, "frames_recorded", None)  # a RecordingPolicy counts its rows
     body = {
-        **state.metadata(),
-        "policy": state.worker.info,
+        **state.metadata().model_dump(),
+        "policy": state.worker.info.to_dict(),
         "service": {"queue_size": s.queue_size, "max_body_bytes": s.max_body_bytes,
                     "fps_window_s": s.fps_window_s, "ratio_window_frames": s.ratio_window_frames,
                     "record_dir": str(s.record) if s.record else None, "record_mode": s.record_mode,
-                    "frames_recorded": state.worker.frames_recorded},
+                    "frames_recorded": recorded or 0},
     }
     return JSONResponse(body)

@@ -16,7 +16,7 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
 from bluevla.clients.protocol import ProtocolError, packb
-from bluevla.service.frames import build_reply, check_size, describe_error, parse_body, record_frame
+from bluevla.service.transport import build_reply, check_size, describe_error, parse_body, to_frame
 from bluevla.service.worker import Job
 
 router = APIRouter()
@@ -43,7 +43,7 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
             await ws.close(code=1011, reason="the policy failed to load")
             return
         await asyncio.sleep(_READY_POLL_S)
-    await ws.send_bytes(packb(state.metadata()))
+    await ws.send_bytes(packb(state.metadata().model_dump()))
     as_msgpack = errors == "msgpack"
     loop = asyncio.get_running_loop()
     pending: asyncio.Future | None = None  # a receive started while a frame ran (the client's next message)
@@ -61,7 +61,7 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
                                                              "a binary frame", status=400)
                 check_size(len(data), state.settings.max_body_bytes)
                 obs = parse_body(data, binary=True, record_enabled=state.settings.record is not None)
-                job = Job(obs, loop, request_id=rid, received=received)
+                job = Job(to_frame(obs, rid), loop, request_id=rid, received=received)
                 state.worker.submit(job)
                 pending = asyncio.ensure_future(ws.receive())  # notices a disconnect while the frame runs
                 done, _ = await asyncio.wait({job.future, pending}, return_when=asyncio.FIRST_COMPLETED)
@@ -73,7 +73,7 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
             except Exception as exc:  # noqa: BLE001 - in-band error, the session continues
                 await _send_error(ws, state, exc, rid, as_msgpack)
                 continue
-            record_frame(state, job, decision)
+            state.metrics.observe_frame(decision, job.elapsed_s())
             await ws.send_bytes(packb(build_reply(job, decision, binary=True)))
     except WebSocketDisconnect:
         return

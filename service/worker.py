@@ -18,8 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from bluevla.clients.protocol import Observation, ProtocolError
-from bluevla.models.types import Cancelled, EgoState
+from bluevla.clients.protocol import ProtocolError
+from bluevla.models.types import Cancelled, Decision, Frame, ModelInfo, Policy
 from bluevla.service.metrics import ServiceMetrics
 
 log = logging.getLogger("bluevla.worker")
@@ -39,7 +39,7 @@ class Job:
     """One frame in flight. `events` (streaming only) receives ("gate", p, language), ("token", piece) ... and
     finally ("done",), always in that order (call_soon_threadsafe keeps the worker's order)."""
 
-    obs: Observation
+    frame: Frame
     loop: asyncio.AbstractEventLoop
     request_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     received: float = field(default_factory=time.monotonic)  # monotonic seconds when the request arrived
@@ -59,6 +59,10 @@ class Job:
     @property
     def cancelled(self) -> bool:
         return self._cancel.is_set()
+
+    def elapsed_s(self) -> float:
+        """Seconds since the request arrived (the request-duration metric)."""
+        return time.monotonic() - self.received
 
     def queue_ms(self) -> float:
         return 1000.0 * ((self.started or time.monotonic()) - self.received)
@@ -97,50 +101,25 @@ def input_error(exc: ValueError) -> ProtocolError:
     return ProtocolError("invalid_field", text)
 
 
-def _ego_state(obs: Observation) -> EgoState | None:
-    if obs.ego is None:
-        return None
-    e = obs.ego
-    return EgoState(x=e.x, y=e.y, yaw=e.yaw, speed=e.speed, acceleration=e.acceleration, steer=e.steer)
-
-
-def recording_meta(job: Job, decision: Any) -> dict[str, Any]:
-    """The row bluevla.models.features.FeatureRecorder stores next to the hidden state."""
-    obs, ego = job.obs, job.obs.ego
-    meta: dict[str, Any] = {
-        "route_id": obs.route_id or "", "seed": obs.seed, "frame": obs.frame,
-        "speed": ego.speed if ego else obs.speed,
-        "mode": decision.mode, "gate_prob": float(decision.gate_prob), "language": bool(decision.language),
-        "branch": "language" if decision.language else "direct", "request_id": job.request_id, "time": time.time(),
-    }
-    if ego is not None:
-        meta.update(x=ego.x, y=ego.y, yaw=ego.yaw, acceleration=ego.acceleration, steer=ego.steer)
-    return {k: v for k, v in meta.items() if v is not None}
-
-
 class InferenceWorker:
     """Owns the policy on one thread. `start(load)` loads and warms up there; `ready` is set after warm-up."""
 
-    def __init__(self, metrics: ServiceMetrics, queue_size: int, recorder: Any = None, record_all: bool = True):
+    def __init__(self, metrics: ServiceMetrics, queue_size: int):
         self.metrics = metrics
-        self.recorder = recorder  # bluevla.models.features.FeatureRecorder or None
-        self.record_all = record_all  # False: only frames whose observation asks (record: true)
         self._queue: queue.Queue[Job | None] = queue.Queue(maxsize=queue_size)
         self._thread: threading.Thread | None = None
-        self.policy: Any = None
-        self.info: dict[str, Any] = {}
+        self.policy: Policy | None = None
+        self.info: ModelInfo | None = None  # set once loaded and warmed up
         self.ready = threading.Event()
         self.failure: BaseException | None = None  # why loading or warm-up failed
-        self.frames_recorded = 0
 
-    def start(self, load: Callable[[], Any], on_failure: Callable[[BaseException], None] | None = None) -> None:
+    def start(self, load: Callable[[], Policy], on_failure: Callable[[BaseException], None] | None = None) -> None:
         def run() -> None:
             try:
                 policy = load()
                 policy.warmup()  # one frame through every branch, before /readyz says 200
                 self.policy, self.info = policy, policy.info()
-                gate = self.info.get("gate", {})
-                self.metrics.set_model(str(self.info.get("backbone")), gate.get("sha256"), float(policy.threshold))
+                self.metrics.set_model(self.info.backbone, self.info.gate.sha256, float(policy.threshold))
             except BaseException as exc:  # noqa: BLE001 - reported through /readyz and the start-up log
                 log.exception("loading or warming up the policy failed")
                 self.failure = exc
@@ -179,8 +158,9 @@ class InferenceWorker:
             except queue.Full:
                 pass
             self._thread.join(timeout)
-        if self.recorder is not None:
-            self.recorder.close()
+        close = getattr(self.policy, "close", None)  # a recording policy flushes its last shard
+        if close is not None:
+            close()
 
     def _serve(self) -> None:
         while True:
@@ -207,19 +187,11 @@ class InferenceWorker:
             self.metrics.running.dec()
             job._resolve(decision, error=error) if error is None else job._resolve(error=error)
 
-    def _infer(self, job: Job) -> Any:
-        obs = job.obs
-        decision = self.policy.infer(
-            obs.image, obs.speed, obs.target_points, obs.mode, ego=_ego_state(obs),
+    def _infer(self, job: Job) -> Decision:
+        assert self.policy is not None
+        return self.policy.infer(
+            job.frame,
             on_gate=lambda p, language: job._emit("gate", float(p), bool(language)),
             on_token=(lambda piece: job._emit("token", piece)) if job.events is not None else None,
             cancelled=lambda: job.cancelled,
         )
-        if self.recorder is not None and (self.record_all or obs.record):
-            try:
-                self.recorder.write(decision.hidden, recording_meta(job, decision))
-                self.frames_recorded += 1
-            except Exception:  # noqa: BLE001 - a full disk loses the row, not the client's answer
-                log.exception("recording features for request %s failed", job.request_id)
-                self.metrics.error("record")
-        return decision

@@ -40,22 +40,27 @@ def summarise(ms: list[float]) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from bluevla.models import load_policy
+    from bluevla.models import STRATEGIES, load_policy
+    from bluevla.models.reference import ReferencePolicy
     from bluevla.models.synthetic import synthetic_frames
+    from bluevla.models.types import Frame
 
     if args.frames < 1:
         raise ValueError("--frames must be at least 1")
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
     for s in strategies:
-        if s not in ("fused", "reference"):
+        if s not in STRATEGIES:
             raise ValueError(f"--strategies: unknown strategy {s!r}")
     t0 = time.perf_counter()
     policy = load_policy(args.backbone, args.gate, args.threshold, max_new_tokens=args.max_new_tokens)
     load_s = time.perf_counter() - t0
     frames = synthetic_frames(args.frames + args.warmup, seed=args.seed)
     warm, timed = frames[: args.warmup], frames[args.warmup :]
+    # both strategies over the same backbone and gate
+    policies = {"fused": policy, "reference": ReferencePolicy(policy.model, policy.gate,
+                                                              max_new_tokens=policy.max_new_tokens)}
     for f in warm:
-        policy.infer(f.image, f.speed, f.target_points, mode="language")
+        policy.infer(Frame(f.image, f.speed, f.target_points, mode="language"))
 
     results: dict[str, dict] = {}
     bar = tqdm(total=len(strategies) * len(MODES) * len(timed), desc="bench-model", file=sys.stderr)
@@ -63,10 +68,10 @@ def run(args: argparse.Namespace) -> int:
         for mode in MODES:
             lat, tokens, stages, lang = [], [], [], 0
             for f in timed:
-                d = policy.infer(f.image, f.speed, f.target_points, mode=mode, strategy=strategy)
-                lat.append(d.timings["total"])
+                d = policies[strategy].infer(Frame(f.image, f.speed, f.target_points, mode=mode))
+                lat.append(d.timings.total)
                 tokens.append(d.generated_tokens)
-                stages.append(d.timings)
+                stages.append(d.timings.as_dict())
                 lang += d.language
                 bar.update()
             results.setdefault(strategy, {})[mode] = {
@@ -88,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
             ratios[f"reference_over_fused_{mode}"] = med("reference", mode) / med("fused", mode)
     report = {
         "backbone": policy.cfg.name,
-        "parameters": policy.info()["parameters"],
+        "parameters": policy.info().parameters,
         "gate": policy.gate.info(),
         "frames": len(timed),
         "max_new_tokens": policy.max_new_tokens,

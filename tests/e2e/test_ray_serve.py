@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bluevla.models.types import Frame
 from ray_serve_driver import SPEED, TARGET_POINTS, camera, session_seeds
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
@@ -97,7 +98,7 @@ def test_every_replica_exports_its_own_metrics(ray_run) -> None:
 def test_replies_equal_the_policy_in_process(ray_run) -> None:
     result, policy = ray_run
     for reply in result["replies"]:
-        d = policy.infer(camera(reply["seed"]), SPEED, np.asarray(TARGET_POINTS, np.float32), mode=reply["mode"])
+        d = policy.infer(Frame(camera(reply["seed"]), SPEED, np.asarray(TARGET_POINTS, np.float32), mode=reply["mode"]))
         where = f"{reply['via']} seed {reply['seed']}"
         assert reply["mode"] == d.mode and reply["language"] == d.language, where
         assert reply["gate_prob"] == pytest.approx(d.gate_prob, abs=1e-6), where

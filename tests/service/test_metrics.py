@@ -64,15 +64,15 @@ def test_counters_follow_the_traffic(client, frame):
 def test_ratio_and_fps_windows():
     import numpy as np
 
-    from bluevla.models.types import Decision
+    from bluevla.models.types import Decision, StageTimings, branch_name
     from bluevla.service.metrics import ServiceMetrics
 
     metrics = ServiceMetrics(fps_window_s=0.5, ratio_window_frames=4)
 
     def frame(language):
         return Decision(route=np.zeros((20, 2)), speed_wps=np.zeros((10, 2)), text="a" if language else None,
-                        gate_prob=0.9 if language else 0.1, language=language, mode="gate",
-                        hidden=np.zeros(4), timings={"prefill": 1.0, "total": 2.0})
+                        gate_prob=0.9 if language else 0.1, branch=branch_name(language), mode="gate",
+                        hidden=np.zeros(4), timings=StageTimings(prefill=1.0, total=2.0))
 
     for language in [True, False, False, False, True]:  # the first falls out of the 4-frame window
         metrics.observe_frame(frame(language), 0.01)

@@ -84,13 +84,12 @@ def test_malformed_arrays_and_bodies_are_refused_without_pickle():
 
 
 def test_result_round_trips_through_both_encodings():
-    from bluevla.models.types import Decision
+    from types import SimpleNamespace
 
-    d = Decision(route=np.ones((20, 2), np.float32), speed_wps=np.zeros((10, 2), np.float32), text=None,
-                 gate_prob=0.7, language=True, mode="gate", hidden=np.zeros(8, np.float32),
-                 timings={"prefill": 3.0, "total": 9.0}, generated_tokens=4)
+    d = SimpleNamespace(route=np.ones((20, 2), np.float32), speed_wps=np.zeros((10, 2), np.float32), text=None,
+                        gate_prob=0.7, language=True, mode="gate", generated_tokens=4)
     for binary in (True, False):
-        wire = P.result_to_wire(d, "req-1", binary=binary)
+        wire = P.result_to_wire(d, "req-1", binary=binary, server_timing={"prefill_ms": 3.0, "total_ms": 9.0})
         raw = P.unpackb(P.packb(wire)) if binary else json.loads(json.dumps(wire))
         result = P.parse_result(raw)
         assert result.route.shape == (20, 2) and result.language and result.branch == "language"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from bluevla.models.types import Frame
+
 import io
 
 import numpy as np
@@ -46,8 +48,8 @@ def test_same_preset_and_seed_give_identical_weights_and_decisions(tiny_policy):
     assert not torch.equal(other_seed.action_queries, again.action_queries)
     frame = synthetic_frames(1, seed=5)[0]
     policy2 = Policy(again, tiny_policy.gate)
-    d1 = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="language")
-    d2 = policy2.infer(frame.image, frame.speed, frame.target_points, mode="language")
+    d1 = tiny_policy.infer(Frame(frame.image, frame.speed, frame.target_points, mode="language"))
+    d2 = policy2.infer(Frame(frame.image, frame.speed, frame.target_points, mode="language"))
     assert d1.text == d2.text and np.array_equal(d1.route, d2.route) and np.array_equal(d1.hidden, d2.hidden)
 
 
@@ -56,8 +58,8 @@ def test_save_and_load_directory_round_trip(tiny_policy, tmp_path):
     loaded = load_backbone(tmp_path / "bb")
     assert loaded.cfg == tiny_policy.cfg
     frame = synthetic_frames(1, seed=6)[0]
-    d1 = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="direct")
-    d2 = Policy(loaded, tiny_policy.gate).infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    d1 = tiny_policy.infer(Frame(frame.image, frame.speed, frame.target_points, mode="direct"))
+    d2 = Policy(loaded, tiny_policy.gate).infer(Frame(frame.image, frame.speed, frame.target_points, mode="direct"))
     assert np.array_equal(d1.route, d2.route) and np.array_equal(d1.hidden, d2.hidden)
 
 
@@ -125,7 +127,7 @@ def test_tiling_rule_for_other_aspect_ratios():
 
 
 def test_other_aspect_ratio_runs_end_to_end(tiny_policy):
-    d = tiny_policy.infer(np.full((448, 448, 3), 80, np.uint8), 3.0, np.ones((2, 2)), mode="direct")
+    d = tiny_policy.infer(Frame(np.full((448, 448, 3), 80, np.uint8), 3.0, np.ones((2, 2)), mode="direct"))
     assert d.route.shape == (20, 2) and np.all(np.isfinite(d.route))
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from bluevla.models.types import Frame
+
 import numpy as np
 import pytest
 
@@ -10,9 +12,9 @@ from bluevla.models.synthetic import synthetic_frames
 
 
 def test_default_gate_is_reported_untrained_and_calibrated(tiny_policy):
-    info = tiny_policy.info()["gate"]
-    assert info["kind"] == "mlp" and info["untrained"] is True
-    assert info["source"]["kind"] == "embedded-default"
+    info = tiny_policy.info().gate
+    assert info.kind == "mlp" and info.untrained is True
+    assert info.source["kind"] == "embedded-default"
     hidden = dg.calibration_hidden_states(tiny_policy.model, 16)
     probs = tiny_policy.gate.probabilities(hidden)
     assert np.mean(probs >= tiny_policy.threshold) == pytest.approx(0.20, abs=1 / 16 + 1e-9)
@@ -35,6 +37,6 @@ def test_default_gate_is_cached_per_backbone(tiny_policy, tmp_path, monkeypatch)
 
 def test_default_gate_sends_some_frames_each_way(tiny_policy):
     frames = synthetic_frames(12, seed=99)  # not the calibration frames
-    decisions = [tiny_policy.infer(f.image, f.speed, f.target_points, mode="direct") for f in frames]
+    decisions = [tiny_policy.infer(Frame(f.image, f.speed, f.target_points, mode="direct")) for f in frames]
     above = sum(d.gate_prob >= tiny_policy.threshold for d in decisions)
     assert 0 < above < len(frames)

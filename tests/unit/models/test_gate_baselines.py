@@ -23,7 +23,7 @@ def test_protocol_fields_and_info():
         gate = make_baseline_gate(kind)
         assert gate.kind == kind and gate.sha256 is None and gate.hidden_size is None and gate.untrained is False
         info = gate.info()
-        assert info["kind"] == kind and info["threshold"] == gate.threshold and info["source"]["type"] == "baseline"
+        assert info.kind == kind and info.threshold == gate.threshold and info.source["type"] == "baseline"
 
 
 def test_always_and_never():
@@ -62,7 +62,7 @@ def test_kinematic_gates_threshold_their_feature(kind, field, value_under, value
     below = make_baseline_gate(kind, feature_threshold=threshold, below=True)
     assert decide(below, GateContext(speed=0.0, ego=EgoState(**{field: value_under})))
     assert not decide(below, GateContext(speed=0.0, ego=EgoState(**{field: value_over})))
-    assert str(threshold) in gate.info()["source"]["rule"]
+    assert str(threshold) in gate.info().source["rule"]
 
 
 def test_speed_gate_uses_frame_speed_without_ego():

@@ -10,12 +10,16 @@ from bluevla.models.decoders import generate_cached, generate_reference
 from bluevla.models.prefill import forward, fused_prefill, queries_after, reference_prefill
 from bluevla.models.prompt import prompt_embeddings, prompt_text
 from bluevla.models.synthetic import synthetic_frames
-from bluevla.models.types import Cancelled
+from bluevla.models.types import Cancelled, Frame
 
 
 @pytest.fixture(scope="module")
 def frame():
     return synthetic_frames(1, seed=3)[0]
+
+
+def as_frame(f, mode: str = "gate") -> Frame:
+    return Frame(f.image, f.speed, f.target_points, mode=mode)
 
 
 @pytest.fixture(scope="module")
@@ -84,9 +88,8 @@ def test_generation_stops_at_eos(tiny_policy, embeds):
 
 
 def test_modes_and_threshold(tiny_policy, frame):
-    args = (frame.image, frame.speed, frame.target_points)
-    direct = tiny_policy.infer(*args, mode="direct")
-    language = tiny_policy.infer(*args, mode="language")
+    direct = tiny_policy.infer(as_frame(frame, "direct"))
+    language = tiny_policy.infer(as_frame(frame, "language"))
     assert direct.text is None and not direct.language and direct.generated_tokens == 0
     assert language.language and language.generated_tokens == tiny_policy.max_new_tokens and language.text
     assert direct.gate_prob == pytest.approx(language.gate_prob, abs=1e-6)  # the gate runs in every mode
@@ -96,37 +99,41 @@ def test_modes_and_threshold(tiny_policy, frame):
     saved = gate.threshold
     try:
         gate.threshold = 0.0
-        assert tiny_policy.infer(*args).language
+        assert tiny_policy.infer(as_frame(frame)).language
         gate.threshold = 1.0 + 1e-6
-        assert not tiny_policy.infer(*args).language
+        assert not tiny_policy.infer(as_frame(frame)).language
     finally:
         gate.threshold = saved
-    for stage in ("preprocess", "vision", "prefill", "gate", "decode_language", "decode_action", "total"):
-        assert language.timings[stage] >= 0.0
-    assert language.timings["decode_language"] > direct.timings["decode_language"] == 0.0
+    timings = language.timings.as_dict()
+    assert set(timings) == {"preprocess", "vision", "prefill", "gate", "decode_language", "decode_action", "total"}
+    assert all(ms >= 0.0 for ms in timings.values())
+    assert language.timings.decode_language > direct.timings.decode_language == 0.0
+    assert direct.timings.total >= direct.timings.prefill > 0.0
 
 
 def test_reference_strategy_decides_the_same(tiny_policy, frame):
-    args = (frame.image, frame.speed, frame.target_points)
+    from bluevla.models.reference import ReferencePolicy
+
+    reference = ReferencePolicy(tiny_policy.model, tiny_policy.gate)
+    assert reference.info().strategy == "reference" and tiny_policy.info().strategy == "fused"
     for mode in ("direct", "gate"):
-        fused = tiny_policy.infer(*args, mode=mode)
-        ref = tiny_policy.infer(*args, mode=mode, strategy="reference")
-        assert ref.strategy == "reference" and fused.language == ref.language
+        fused = tiny_policy.infer(as_frame(frame, mode))
+        ref = reference.infer(as_frame(frame, mode))
+        assert fused.language == ref.language
+        np.testing.assert_allclose(ref.hidden, fused.hidden, atol=1e-5)
         np.testing.assert_allclose(fused.route, ref.route, atol=1e-4)
         np.testing.assert_allclose(fused.speed_wps, ref.speed_wps, atol=1e-4)
 
 
 def test_streaming_pieces_and_cancellation(tiny_policy, frame):
     pieces, gates = [], []
-    d = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="language",
-                          on_token=pieces.append, on_gate=lambda p, lang: gates.append((p, lang)))
+    d = tiny_policy.infer(as_frame(frame, "language"), on_token=pieces.append, on_gate=lambda p, lang: gates.append((p, lang)))
     assert "".join(pieces) == d.text
     assert gates == [(d.gate_prob, True)]
     assert d.ttft_ms is not None and len(d.inter_token_ms) == d.generated_tokens - 1
     count = []
     with pytest.raises(Cancelled):
-        tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="language",
-                          on_token=count.append, cancelled=lambda: len(count) >= 5)
+        tiny_policy.infer(as_frame(frame, "language"), on_token=count.append, cancelled=lambda: len(count) >= 5)
     assert 5 <= len(count) < tiny_policy.max_new_tokens
 
 
@@ -144,14 +151,16 @@ def test_streaming_pieces_and_cancellation(tiny_policy, frame):
     ],
 )
 def test_bad_inputs_name_the_field(tiny_policy, frame, kwargs, field):
+    """A Frame built by hand is guarded once (construction); encoded bytes fail where they are decoded."""
     args = {"image": frame.image, "speed": frame.speed, "target_points": frame.target_points, "mode": "direct"}
     args.update(kwargs)
     with pytest.raises(ValueError, match=f"^{field}:"):
-        tiny_policy.infer(**args)
+        tiny_policy.infer(Frame(**args))
 
 
 def test_device_is_reported_and_checked(tiny_policy):
-    assert tiny_policy.info()["device"] == "cpu"  # this machine has no GPU: auto → cpu
+    expected = "cuda" if torch.cuda.is_available() else "cpu"  # load_policy's device="auto"
+    assert tiny_policy.info().device.startswith(expected)
     from bluevla.models import load_policy
 
     with pytest.raises(ValueError, match="^device:"):
@@ -164,11 +173,12 @@ def test_cuda_policy_decides_like_the_cpu_one(tiny_policy, frame):
     from bluevla.models import load_policy
 
     gpu = load_policy("tiny", gate_kind="never", device="cuda")
-    assert gpu.info()["device"].startswith("cuda")
-    a = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="direct")
-    b = gpu.infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    assert gpu.info().device.startswith("cuda")
+    cpu = load_policy("tiny", gate_kind="never", device="cpu")
+    a = cpu.infer(as_frame(frame, "direct"))
+    b = gpu.infer(as_frame(frame, "direct"))
     np.testing.assert_allclose(a.route, b.route, atol=1e-3)
     np.testing.assert_allclose(a.hidden, b.hidden, atol=1e-3)
     # greedy text may part ways where two logits tie within GPU rounding; the branch itself must run
-    spoken = gpu.infer(frame.image, frame.speed, frame.target_points, mode="language")
+    spoken = gpu.infer(as_frame(frame, "language"))
     assert spoken.language and spoken.generated_tokens == gpu.max_new_tokens and spoken.route.shape == (20, 2)

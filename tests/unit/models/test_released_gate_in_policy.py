@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from bluevla.models.types import Frame
+
 import numpy as np
 import torch
 
@@ -18,10 +20,10 @@ def test_released_gate_serves_tiny(shared_data, tmp_path, tiny_policy):
     policy = load_policy("tiny", gate=tmp_path / "blue.onnx")
     assert policy.gate.sha256 == meta["sha256"] and policy.threshold == 0.66
     info = policy.info()
-    assert info["gate"]["sha256"] == meta["sha256"] and not info["gate"]["untrained"]
+    assert info.gate.sha256 == meta["sha256"] and not info.gate.untrained
 
     frame = synthetic_frames(1, seed=11)[0]
-    d = policy.infer(frame.image, frame.speed, frame.target_points)
+    d = policy.infer(Frame(frame.image, frame.speed, frame.target_points))
     # the probability is the released MLP applied to this frame's prefill hidden state
     module = build_gate_module(load_blue_checkpoint(pt)).eval()
     with torch.no_grad():
@@ -29,6 +31,6 @@ def test_released_gate_serves_tiny(shared_data, tmp_path, tiny_policy):
     assert abs(d.gate_prob - want) < 1e-5
     assert d.language == (want >= 0.66)
     # same backbone, same hidden state as the default policy: only the gate differs
-    base = tiny_policy.infer(frame.image, frame.speed, frame.target_points, mode="direct")
+    base = tiny_policy.infer(Frame(frame.image, frame.speed, frame.target_points, mode="direct"))
     np.testing.assert_array_equal(base.hidden, d.hidden)
-    assert Policy(tiny_policy.model, policy.gate).infer(frame.image, frame.speed, frame.target_points).gate_prob == d.gate_prob
+    assert Policy(tiny_policy.model, policy.gate).infer(Frame(frame.image, frame.speed, frame.target_points)).gate_prob == d.gate_prob

@@ -1,5 +1,5 @@
-"""What HTTP, SSE and WebSocket share: body → Observation, job → reply with server_timing, exception → counted
-error (status, body, headers). The routes only frame these."""
+"""What HTTP, SSE and WebSocket share: body → Observation → the model's Frame, decision → reply with
+server_timing, exception → counted error (status, body, headers). The routes only frame these."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from bluevla.clients.protocol import (
     result_to_wire,
     unpackb,
 )
-from bluevla.models.types import Cancelled
+from bluevla.models.types import Cancelled, Decision, EgoState, Frame, FrameTags
 from bluevla.service.worker import Job, NotReady, QueueFull
 
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -62,17 +62,23 @@ def parse_body(body: bytes, *, binary: bool, record_enabled: bool) -> Observatio
     return obs
 
 
-def build_reply(job: Job, decision: Any, *, binary: bool) -> dict[str, Any]:
+def to_frame(obs: Observation, request_id: str) -> Frame:
+    """The validated observation as the model's typed input (the wire already checked every field)."""
+    e = obs.ego
+    ego = None if e is None else EgoState(x=e.x, y=e.y, yaw=e.yaw, speed=e.speed, acceleration=e.acceleration,
+                                          steer=e.steer)
+    tags = FrameTags(request_id=request_id, route_id=obs.route_id, seed=obs.seed, frame=obs.frame, record=obs.record)
+    return Frame(obs.image, obs.speed, obs.target_points, mode=obs.mode, ego=ego, tags=tags)
+
+
+def build_reply(job: Job, decision: Decision, *, binary: bool) -> dict[str, Any]:
     """The result dict; server_timing = the policy's stage ms + queue wait + the whole server time."""
-    timing = {f"{stage}_ms": round(float(ms), 3) for stage, ms in decision.timings.items()}
+    timing = {f"{stage}_ms": round(float(ms), 3) for stage, ms in decision.timings.as_dict().items()}
     timing["queue_ms"] = round(job.queue_ms(), 3)
     timing["request_ms"] = round(1000.0 * (time.monotonic() - job.received), 3)
+    tags = job.frame.tags
     return result_to_wire(decision, job.request_id, binary=binary, server_timing=timing,
-                          route_id=job.obs.route_id, frame=job.obs.frame)
-
-
-def record_frame(state: Any, job: Job, decision: Any) -> None:
-    state.metrics.observe_frame(decision, time.monotonic() - job.received)
+                          route_id=tags.route_id, frame=tags.frame)
 
 
 async def wait_for_job(state: Any, job: Job, disconnected: Awaitable[Any] | None) -> Any:
