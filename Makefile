@@ -1,20 +1,21 @@
-# bluevla: `make serve` runs the service on the embedded default; `make test` runs the test suite.
-# Both create .venv when it is missing: the CPU build of torch 2.13.0 first, then the project.
+# bluevla: `make serve` runs the service on the embedded default; `make test` lints and runs the whole suite.
+# Both create .venv when it is missing: the CPU build of torch 2.13.0 first, then the project with its extras.
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.bluevla-installed
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
+# serve + toolkit + sim + loadtest for the product; ray and test for the suite (ray: ~80 MB, a minute more)
+EXTRAS := serve,toolkit,sim,loadtest,ray,test
 
-.PHONY: venv serve test bench clean
+.PHONY: venv serve test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	# ray: Ray Serve for deploy/ray_serve.py and its test (~80 MB, about a minute more)
-	$(BIN)/pip install -q -e '.[sim,test,ray]'
+	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 	# openpi's own client (declares numpy<2 but works with numpy 2): for the protocol tests.
 	$(BIN)/pip install -q --no-deps openpi-client==0.1.2
 	touch $(STAMP)
@@ -24,8 +25,15 @@ venv: $(STAMP)
 serve: $(STAMP)
 	$(BIN)/bluevla serve --host $(HOST) --port $(PORT)
 
-test: $(STAMP)
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: lint
 	$(BIN)/python -m pytest -q
+
+# unit tests only (models, clients, deploy files): under a minute
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q tests/unit
 
 bench: $(STAMP)
 	$(BIN)/bluevla bench-model --backbone tiny --frames 3 --json runs/bench_model_tiny.json

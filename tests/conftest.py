@@ -14,6 +14,16 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("BLUEVLA_SHARED", REPO.parent / "shared"))
 
 
+LANES = ("unit", "service", "e2e")  # tests/<lane>/…: the folder is the marker (`pytest -m unit`)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        lane = Path(item.fspath).relative_to(REPO / "tests").parts[0]
+        if lane in LANES:
+            item.add_marker(getattr(pytest.mark, lane))
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """../shared/data: the released BLUE gate, a Bench2Drive result file, routes, ability lists."""
