@@ -7,7 +7,7 @@ defined only when `leaderboard` and `carla` import, so this module loads anywher
 Frames. CARLA's world frame is left-handed (x east, y south, z up; yaw in degrees from +x towards +y, i.e.
 clockwise seen from above). GNSS (lat, lon in degrees) maps to it by CARLA's Mercator projection around the
 map's geo-reference (0°, 0° on the standard towns). The IMU compass is radians clockwise from north (−y), so
-yaw = compass − π/2. The service's ego frame is x forward, y left, metres.
+yaw = compass − π/2. The service's ego frame is x forward, y left, metres (`bluevla.clients.geometry`).
 
 Run it (leaderboard / Bench2Drive): `TEAM_AGENT=clients/carla_agent.py`, `TEAM_CONFIG` a JSON file with
 {"url": ..., "protocol": "ws"|"http", "mode": "gate"|"language"|"direct"} (or empty: `BLUEVLA_URL`,
@@ -26,6 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from bluevla.clients.controller import Control, PIDController
+from bluevla.clients.geometry import world_to_ego
 
 EARTH_RADIUS_M = 6378137.0  # CARLA's geo-projection radius (WGS84 equatorial)
 
@@ -63,14 +64,6 @@ def compass_to_yaw(compass: float) -> float:
     return math.atan2(math.sin(compass - math.pi / 2), math.cos(compass - math.pi / 2))
 
 
-def world_to_ego(points: np.ndarray, ego_xy: np.ndarray, yaw: float) -> np.ndarray:
-    """(N, 2) CARLA world points → ego frame (x forward, y left), metres."""
-    d = np.atleast_2d(points) - ego_xy  # (N, 2)
-    forward = np.array([math.cos(yaw), math.sin(yaw)])
-    right = np.array([-math.sin(yaw), math.cos(yaw)])  # +90° in CARLA's left-handed frame points right
-    return np.stack([d @ forward, -(d @ right)], axis=1)
-
-
 class RoutePlanner:
     """The route as CARLA world points; pops those already reached and gives the next two as target points."""
 
@@ -85,7 +78,7 @@ class RoutePlanner:
         """(2, 2) ego frame: the next and the following route point (the last one twice at the route's end)."""
         while len(self._route) > 1:
             here = np.linalg.norm(self._route[0] - ego_xy)
-            passed = np.linalg.norm(self._route[1] - ego_xy) < here and world_to_ego(self._route[0], ego_xy, yaw)[0, 0] < 0
+            passed = np.linalg.norm(self._route[1] - ego_xy) < here and world_to_ego(self._route[0], ego_xy, yaw)[0] < 0
             if here >= self.reached_m and not passed:
                 break
             self._route.pop(0)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bluevla.clients.geometry import world_to_ego
 from bluevla.clients.protocol import encode_png
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -102,8 +103,6 @@ def sim_frames(count: int, image_size: tuple[int, int], seed: int = 0) -> list[L
     its lane; target points 10 m and 30 m ahead on the ego's lane, in the ego frame."""
     import gymnasium
     import highway_env  # noqa: F401 - registers the environments
-
-    from bluevla.clients.carla_agent import world_to_ego  # highway-env's world is y-down like CARLA's: same transform
 
     height, width = image_size
     env = gymnasium.make("highway-v0", render_mode="rgb_array", config={

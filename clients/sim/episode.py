@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from bluevla.clients.controller import Control, PIDController
+from bluevla.clients.geometry import ego_to_world
 from bluevla.clients.sim.results import STATUS_AGENT_CRASHED, STATUS_COMPLETED, RouteResult
 from bluevla.clients.sim.route import target_points
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
@@ -107,13 +108,6 @@ def fit_frame(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     top, left = (hw[0] - nh) // 2, (hw[1] - nw) // 2
     out[top:top + nh, left:left + nw] = frame[rows][:, cols]
     return out
-
-
-def ego_to_world(points: np.ndarray, xy: np.ndarray, heading: float) -> np.ndarray:
-    """Ego frame (k, 2) (x forward, y left) → highway-env world (k, 2)."""
-    p = np.asarray(points, dtype=np.float64)
-    c, s = np.cos(heading), np.sin(heading)
-    return np.stack([xy[0] + p[:, 0] * c + p[:, 1] * s, xy[1] + p[:, 0] * s - p[:, 1] * c], axis=1)
 
 
 def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: str, route_id: str,

@@ -1,8 +1,8 @@
 """Routes on highway-env's road network: a dense polyline, progress along it, target points in the ego frame.
 
 Pure numpy. World coordinates are highway-env's: metres, x to the right and **y down** on the rendered frame,
-heading measured from +x towards +y. So a vehicle's left is `(sin h, -cos h)`, and the ego frame the protocol uses
-(x forward, **y left**) is that frame mirrored, not just rotated.
+heading measured from +x towards +y; `bluevla.clients.geometry` turns that into the protocol's ego frame
+(x forward, **y left**).
 
 Lanes are duck-typed (highway-env's `AbstractLane`): `position(longitudinal, lateral) -> (2,)`,
 `local_coordinates(position) -> (longitudinal, lateral)` and `length`.
@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+from bluevla.clients.geometry import world_to_ego
 
 SAMPLE_SPACING_M = 1.0  # distance between polyline points sampled from a lane
 TARGET_AHEAD_M = (10.0, 30.0)  # the two target points: metres of route ahead of the ego's projection
@@ -78,20 +80,11 @@ class Route:
         return float(self.stations[i0 + k] + t[k] * seg_len), float(dist[k])
 
 
-def to_ego_frame(points: np.ndarray, ego_xy: Sequence[float], heading: float) -> np.ndarray:
-    """World points (k, 2) → ego frame (k, 2): x forward, y left, metres (see the module docstring)."""
-    d = np.asarray(points, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)
-    c, s = np.cos(heading), np.sin(heading)
-    forward = d[..., 0] * c + d[..., 1] * s
-    left = d[..., 0] * s - d[..., 1] * c
-    return np.stack([forward, left], axis=-1)
-
-
 def target_points(route: Route, station: float, ego_xy: Sequence[float], heading: float,
                   ahead: tuple[float, float] = TARGET_AHEAD_M) -> np.ndarray:
     """(2, 2) float32: the route points `ahead` metres past the ego's station, in the ego frame."""
     world = np.stack([route.point_at(station + a) for a in ahead])
-    return to_ego_frame(world, ego_xy, heading).astype(np.float32)
+    return world_to_ego(world, ego_xy, heading).astype(np.float32)
 
 
 def _is_lane_change(piece: LanePiece, previous_end: np.ndarray) -> bool:

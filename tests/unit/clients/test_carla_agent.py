@@ -20,7 +20,6 @@ from bluevla.clients.carla_agent import (
     gnss_to_world,
     load_agent_config,
     simlingo_sensors,
-    world_to_ego,
 )
 from bluevla.clients.policy_client import ReplyTimeout
 
@@ -86,13 +85,6 @@ def test_gnss_round_trip_and_compass():
     assert compass_to_yaw(0.0) == pytest.approx(-math.pi / 2)  # north = −y in CARLA
     assert compass_to_yaw(math.pi / 2) == pytest.approx(0.0)  # east = +x
     assert compass_to_yaw(float("nan")) == pytest.approx(-math.pi / 2)
-
-
-def test_world_to_ego_axes():
-    # Ego at (10, 10) heading east (+x). CARLA's +y is south = the ego's right.
-    ego = np.array([10.0, 10.0])
-    local = world_to_ego(np.array([[15.0, 10.0], [10.0, 13.0], [10.0, 7.0]]), ego, 0.0)
-    assert np.allclose(local, [[5.0, 0.0], [0.0, -3.0], [0.0, 3.0]])
 
 
 def test_straight_route_north_drives_straight():

@@ -10,8 +10,8 @@ import pytest
 pytest.importorskip("highway_env")
 
 from bluevla.clients.controller import Control  # noqa: E402
+from bluevla.clients.geometry import world_to_ego  # noqa: E402
 from bluevla.clients.sim.episode import control_to_action, fit_frame, run_episode  # noqa: E402
-from bluevla.clients.sim.route import to_ego_frame  # noqa: E402
 from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env, route_id  # noqa: E402
 
 CAMERA = (512, 1024)  # (H, W) SimLingo's front camera
@@ -60,7 +60,7 @@ def test_control_mapping_brakes_to_a_stop_and_keeps_carlas_steer_sign():
         start, heading = ego.position.copy(), float(ego.heading)
         for _ in range(5):
             env.step(control_to_action(Control(0.2, 0.0, False, 25.0, 24, 20.0), ego.speed, dt))
-        moved = to_ego_frame(ego.position[None], start, heading)[0]
+        moved = world_to_ego(ego.position, start, heading)
     finally:
         env.close()
     assert moved[0] > 5 and moved[1] < -1.0  # steer > 0 (CARLA: right) went right: ego-frame y < 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bluevla.clients.sim.route import LanePiece, RouteProgress, route_from_pieces, target_points, to_ego_frame
+from bluevla.clients.sim.route import LanePiece, RouteProgress, route_from_pieces, target_points
 
 
 class StraightLane:
@@ -45,15 +45,6 @@ def test_point_straight_ahead_is_on_the_x_axis():
     route = route_from_pieces([LanePiece(StraightLane((0, 0), (100, 0)), 0.0, 100.0)])
     tps = target_points(route, 0.0, (0.0, 0.0), 0.0, ahead=(10.0, 30.0))
     np.testing.assert_allclose(tps, [[10.0, 0.0], [30.0, 0.0]], atol=1e-5)
-
-
-def test_left_is_positive_y_in_every_heading():
-    # highway-env's y points down on the frame: heading 0 looks along +x, its left is -y.
-    assert to_ego_frame(np.array([[0.0, -5.0]]), (0, 0), 0.0)[0, 1] == pytest.approx(5.0)
-    # heading +90° (down the frame): left is +x
-    np.testing.assert_allclose(to_ego_frame(np.array([[3.0, 10.0]]), (0, 0), np.pi / 2), [[10.0, 3.0]], atol=1e-9)
-    # a point behind is negative x
-    assert to_ego_frame(np.array([[-4.0, 0.0]]), (0, 0), 0.0)[0, 0] == pytest.approx(-4.0)
 
 
 def test_target_points_on_a_left_curve_point_left():
