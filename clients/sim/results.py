@@ -4,7 +4,7 @@ A record per route: `route_id`, `scenario_name`, `status`, `infractions` (every 
 list of messages; located ones end in `(x=…, y=…, z=…)`), `scores` (`score_route` = route completion %,
 `score_penalty` = product of the leaderboard's per-infraction coefficients, `score_composed` = their product) and
 `meta` (`route_length` m, `duration_game` s, `duration_system` s). Top level: `driving score` (mean composed score),
-`success rate` (fraction of routes Completed with no infraction but min-speed ones, Bench2Drive's definition) and
+`success rate` (fraction of routes that succeed by Bench2Drive's rule, `bluevla.clients.leaderboard`) and
 `eval num`. Penalty coefficients are the leaderboard 2.0 ones (checked against the released Bench2Drive file:
 vehicle 0.6, layout 0.65, red light 0.7, stop 0.8, scenario timeout 0.7, yield 0.7; outside-route-lanes
 1 − percent/100; min speed not penalised by Bench2Drive).
@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from bluevla.clients.leaderboard import is_success
 
 INFRACTION_KINDS: tuple[str, ...] = (
     "collisions_layout", "collisions_pedestrian", "collisions_vehicle", "red_light", "stop_infraction",
@@ -33,7 +35,6 @@ PENALTY: dict[str, float] = {
     "scenario_timeouts": 0.7,
     "yield_emergency_vehicle_infractions": 0.7,
 }
-SUCCESS_STATUSES = ("Completed", "Perfect")
 
 # Statuses a simulated route can end with (module docstring of clients/sim/rules.py says when).
 STATUS_COMPLETED = "Completed"
@@ -105,18 +106,11 @@ class RouteResult:
         }
 
 
-def is_success(record: dict[str, Any]) -> bool:
-    """Bench2Drive: Completed/Perfect and every infraction list except min_speed_infractions empty."""
-    if record["status"] not in SUCCESS_STATUSES:
-        return False
-    return not any(v for k, v in record["infractions"].items() if k != "min_speed_infractions")
-
-
 def results_document(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The merged file: records plus the totals the Bench2Drive merge script writes."""
     n = len(records)
     driving = sum(r["scores"]["score_composed"] for r in records) / n if n else 0.0
-    success = sum(is_success(r) for r in records) / n if n else 0.0
+    success = sum(is_success(r["status"], r["infractions"]) for r in records) / n if n else 0.0
     return {"_checkpoint": {"records": list(records)}, "driving score": driving, "success rate": success,
             "eval num": n}
 

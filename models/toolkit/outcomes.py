@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bluevla.clients.leaderboard import is_success
+
 RUN_MODES: tuple[str, ...] = ("language", "direct", "gate")
-SUCCESS_STATUSES: tuple[str, ...] = ("Completed", "Perfect")
-IGNORED_FOR_SUCCESS: tuple[str, ...] = ("min_speed_infractions",)  # Bench2Drive does not count these
 
 _ROUTE_SCENARIO = re.compile(r"^RouteScenario_(\d+)(?:_rep\d+)?$")
 _REPETITION = re.compile(r"_rep\d+$")
@@ -44,13 +44,6 @@ def parse_location(message: str) -> tuple[float, float, float] | None:
     """(x, y, z) world metres from a leaderboard infraction message, or None when it names no location."""
     match = _LOCATION.search(message)
     return None if match is None else (float(match.group(1)), float(match.group(2)), float(match.group(3)))
-
-
-def is_success(status: str, infractions: dict[str, tuple[str, ...]]) -> bool:
-    """Bench2Drive: status Completed or Perfect and every infraction list but min_speed_infractions empty."""
-    if status not in SUCCESS_STATUSES:
-        return False
-    return not any(messages for kind, messages in infractions.items() if kind not in IGNORED_FOR_SUCCESS)
 
 
 @dataclass(frozen=True)
@@ -256,7 +249,6 @@ __all__ = [
     "ResultFile",
     "RouteOutcome",
     "Run",
-    "is_success",
     "load_manifest",
     "load_results",
     "load_route_scenarios",

@@ -8,7 +8,8 @@ import re
 import numpy as np
 import pytest
 
-from bluevla.clients.sim.results import (INFRACTION_KINDS, STATUS_COLLISION, STATUS_COMPLETED, RouteResult, is_success,
+from bluevla.clients.leaderboard import is_success
+from bluevla.clients.sim.results import (INFRACTION_KINDS, STATUS_COLLISION, STATUS_COMPLETED, RouteResult,
                                  location, manifest_entry, results_document, update_manifest, write_json)
 from bluevla.clients.sim.route import LanePiece, route_from_pieces
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
@@ -57,7 +58,7 @@ def test_scores_totals_and_success_follow_the_leaderboard():
     assert doc["driving score"] == pytest.approx(np.mean([r["scores"]["score_composed"] for r in records]))
     assert doc["success rate"] == pytest.approx(1 / 3)  # only the clean completed route; outside lanes fails it
     assert doc["eval num"] == 3
-    assert [is_success(r) for r in records] == [True, False, False]
+    assert [is_success(r["status"], r["infractions"]) for r in records] == [True, False, False]
     assert records[1]["num_infractions"] == 1
 
 
@@ -74,6 +75,8 @@ def test_the_gate_toolkit_reads_the_file_and_the_manifest(tmp_path):
     assert loaded.records[1].infraction_locations[0].x == pytest.approx(341.478)
     assert parse_location(location(-1.0, 2.5)) == (-1.0, 2.5, 0.0)
     assert loaded.recorded_driving_score == pytest.approx((100.0 + 55.5 * 0.6) / 2)
+    assert [r.success for r in loaded.records] == [True, False]  # the reader counts success as the writer did
+    assert loaded.recorded_success_rate == pytest.approx(0.5)
 
     manifest = tmp_path / "manifest.json"
     update_manifest(manifest, manifest_entry("gate", 3, run_dir / "results.json", None, tmp_path))

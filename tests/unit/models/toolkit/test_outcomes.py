@@ -8,7 +8,6 @@ import pytest
 from outcome_builders import record, write_manifest, write_results
 
 from bluevla.models.toolkit.outcomes import (
-    is_success,
     load_manifest,
     load_results,
     load_route_scenarios,
@@ -43,13 +42,16 @@ def test_parse_location_reads_leaderboard_messages():
     assert parse_location("Average speed is 55.83% of the surrounding traffic's one") is None
 
 
-def test_success_rule_is_bench2drives():
-    clean = {"collisions_vehicle": (), "min_speed_infractions": ("Average speed is 50% of ...",)}
-    assert is_success("Completed", clean)  # min-speed infractions do not count
-    assert is_success("Perfect", clean)
-    assert not is_success("Completed", {**clean, "outside_route_lanes": ("went outside ...",)})
-    assert not is_success("Failed - Agent timed out", clean)
-    assert not is_success("Failed", {})
+def test_route_outcome_success_follows_bench2drives_rule(tmp_path):
+    min_speed = {"min_speed_infractions": ["Average speed is 50% of the surrounding traffic's one"]}
+    path = write_results(tmp_path / "r.json", [
+        record("1"),
+        record("2", infractions=min_speed),  # min-speed infractions do not count
+        record("3", status="Perfect"),
+        record("4", success=False),  # a located vehicle collision
+        record("5", status="Failed - Agent timed out"),
+    ])
+    assert [r.success for r in load_results(path).records] == [True, True, True, False, False]
 
 
 def test_real_result_file_parses(shared_data):
