@@ -1,4 +1,5 @@
-"""Load-test arithmetic: latency summaries, the speedup and its ideal value, the open-loop arrival schedule.
+"""Load-test arithmetic: per-pass summaries (latencies via `bluevla.clients.latency`), the speedup and its ideal
+value, the open-loop arrival schedule.
 
 Pure numpy so it can be unit-tested on hand-made numbers; `loadtest/runner.py` does the traffic.
 """
@@ -9,21 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-PERCENTILES = (50, 90, 99)
-
-
-def latency_summary(latencies_ms: list[float] | np.ndarray) -> dict[str, float | None]:
-    """{"mean", "p50", "p90", "p99"} in ms (linear-interpolated percentiles) over the finite values; all None
-    when there are none (a reply without server_timing is recorded as NaN)."""
-    values = np.asarray(latencies_ms, dtype=np.float64)
-    values = values[np.isfinite(values)]
-    if values.size == 0:
-        return {"mean": None, **{f"p{q}": None for q in PERCENTILES}}
-    summary = {"mean": float(values.mean())}
-    for q in PERCENTILES:
-        summary[f"p{q}"] = float(np.percentile(values, q))
-    return summary
-
+from bluevla.clients.latency import latency_summary
 
 def ideal_speedup(activation_ratio: float, mean_direct_ms: float, mean_language_ms: float) -> float:
     """1 / (ρ + (1 − ρ)·T_direct/T_language): the speedup of gating over language-on-every-frame when a gated

@@ -16,8 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from bluevla.clients.latency import latency_summary
 from bluevla.clients.sim.results import manifest_entry, results_document, update_manifest, write_json
 
 MODES = ("gate", "language", "direct")
@@ -80,14 +79,6 @@ def open_policy(s: SimSettings) -> Any:
     from bluevla.clients.http_client import HttpPolicy
 
     return HttpPolicy(s.url, timeout_s=s.timeout_s, ready_timeout_s=s.ready_timeout_s)
-
-
-def latency_summary(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"mean": float("nan"), "p50": float("nan"), "p90": float("nan"), "p99": float("nan")}
-    a = np.asarray(values, dtype=np.float64)
-    return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-            "p99": float(np.percentile(a, 99))}
 
 
 def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
@@ -162,14 +153,17 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
         "threshold": info.get("threshold"), "frames": len(steps_all), "language_frames": language,
         "activation_ratio": language / len(steps_all) if steps_all else 0.0,
         "client_latency_ms": latency_summary([st.client_ms for st in steps_all]),
-        "server_latency_ms": latency_summary([st.server_ms for st in steps_all if np.isfinite(st.server_ms)]),
-        "server_request_ms": latency_summary(
-            [st.server_request_ms for st in steps_all if np.isfinite(st.server_request_ms)]),
+        "server_latency_ms": latency_summary([st.server_ms for st in steps_all]),  # NaN (no server timing) skipped
+        "server_request_ms": latency_summary([st.server_request_ms for st in steps_all]),
         "driving_score": document["driving score"], "success_rate": document["success rate"],
         "routes": summaries,
     }
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"  # None: no frame got a reply
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -182,8 +176,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     lines.append(
         f"mode {summary['mode']}: driving score {summary['driving_score']:.1f}, success rate "
         f"{100 * summary['success_rate']:.0f}%, {summary['frames']} frames, language on "
-        f"{100 * summary['activation_ratio']:.0f}%, latency mean {lat['mean']:.0f} ms (p50 {lat['p50']:.0f}, "
-        f"p90 {lat['p90']:.0f})")
+        f"{100 * summary['activation_ratio']:.0f}%, latency mean {_ms(lat['mean'])} ms (p50 {_ms(lat['p50'])}, "
+        f"p90 {_ms(lat['p90'])})")
     errors = [r["error"] for r in summary["routes"] if r.get("error")]
     if errors:
         lines.append(f"service errors on {len(errors)} route(s); first: {errors[0]}")

@@ -1,6 +1,7 @@
 """`bluevla bench-model`: in-process latency of every mode × strategy on the same synthetic frames.
 
-Reports median and p90 per (strategy, mode), tokens generated, and the ratios that matter:
+Reports the latency summary (`bluevla.clients.latency`: n, mean, p50, p90, p99) per (strategy, mode), tokens
+generated, and the ratios of medians (p50) that matter:
 language/direct (what the gate saves per frame it sends direct) and reference/fused (what the shared prefill
 and the KV cache save). Ratios come from one run on the same frames, so machine noise mostly cancels.
 """
@@ -15,7 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-MODES = ("direct", "language", "gate")
+from bluevla.clients.latency import latency_summary
+from bluevla.clients.protocol import Mode
+
+# The protocol's three modes, cheapest first: the order they are timed in and the table's (and README's) rows.
+BENCH_ORDER: tuple[Mode, ...] = ("direct", "language", "gate")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,11 +35,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="synthetic frame seed")
     p.add_argument("--json", dest="json_out", default=None, help="write the results here")
     p.set_defaults(func=run)
-
-
-def summarise(ms: list[float]) -> dict[str, float]:
-    a = np.asarray(ms, dtype=float)
-    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "mean": float(a.mean()), "n": len(a)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,9 +58,9 @@ def run(args: argparse.Namespace) -> int:
         policy.infer(f.image, f.speed, f.target_points, mode="language")
 
     results: dict[str, dict] = {}
-    bar = tqdm(total=len(strategies) * len(MODES) * len(timed), desc="bench-model", file=sys.stderr)
+    bar = tqdm(total=len(strategies) * len(BENCH_ORDER) * len(timed), desc="bench-model", file=sys.stderr)
     for strategy in strategies:
-        for mode in MODES:
+        for mode in BENCH_ORDER:
             lat, tokens, stages, lang = [], [], [], 0
             for f in timed:
                 d = policy.infer(f.image, f.speed, f.target_points, mode=mode, strategy=strategy)
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
                 lang += d.language
                 bar.update()
             results.setdefault(strategy, {})[mode] = {
-                "latency_ms": summarise(lat),
+                "latency_ms": latency_summary(lat),
                 "tokens_mean": float(np.mean(tokens)),
                 "language_frames": lang,
                 "stage_ms_median": {k: float(np.median([s[k] for s in stages])) for k in stages[0]},
@@ -78,13 +78,13 @@ def run(args: argparse.Namespace) -> int:
     bar.close()
 
     def med(strategy: str, mode: str) -> float:
-        return results[strategy][mode]["latency_ms"]["median"]
+        return results[strategy][mode]["latency_ms"]["p50"]
 
     ratios: dict[str, float] = {}
     for s in strategies:
         ratios[f"{s}_language_over_direct"] = med(s, "language") / med(s, "direct")
     if {"fused", "reference"} <= set(strategies):
-        for mode in MODES:
+        for mode in BENCH_ORDER:
             ratios[f"reference_over_fused_{mode}"] = med("reference", mode) / med("fused", mode)
     report = {
         "backbone": policy.cfg.name,
@@ -110,6 +110,6 @@ def format_table(report: dict) -> str:
     for strategy, modes in report["results"].items():
         for mode, r in modes.items():
             lat = r["latency_ms"]
-            lines.append(f"{strategy:<10} {mode:<9} {lat['median']:>10.1f} {lat['p90']:>9.1f} {r['tokens_mean']:>7.1f}")
+            lines.append(f"{strategy:<10} {mode:<9} {lat['p50']:>10.1f} {lat['p90']:>9.1f} {r['tokens_mean']:>7.1f}")
     lines += [f"{k}: {v:.2f}×" for k, v in report["ratios"].items()]
     return "\n".join(lines)

@@ -107,7 +107,8 @@ def test_cli_json_and_plot(stand_in, tmp_path, capsys):
     report = json.loads(out.read_text())
     assert set(report["passes"]) == {"gate", "language", "direct"}
     for p in report["passes"].values():
-        assert set(p["latency_ms"]) == {"mean", "p50", "p90", "p99"}
+        assert set(p["latency_ms"]) == {"n", "mean", "p50", "p90", "p99"}
+        assert p["latency_ms"]["n"] == p["frames"] == 6
         assert {"fps", "throughput", "activation_ratio", "frames", "errors"} <= set(p)
     assert report["speedup"] > 0 and report["ideal_speedup"] > 0 and report["frames_source"] == "synthetic"
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -9,20 +9,9 @@ from bluevla.clients.loadtest.stats import (
     PassRecord,
     compare_passes,
     ideal_speedup,
-    latency_summary,
     paired_ideal_speedup,
     poisson_arrivals,
 )
-
-
-def test_latency_summary_percentiles_interpolate_linearly():
-    s = latency_summary(list(range(1, 101)))  # 1..100 ms
-    assert s["mean"] == pytest.approx(50.5)
-    assert s["p50"] == pytest.approx(50.5)
-    assert s["p90"] == pytest.approx(90.1)
-    assert s["p99"] == pytest.approx(99.01)
-    assert latency_summary([7.0]) == {"mean": 7.0, "p50": 7.0, "p90": 7.0, "p99": 7.0}
-    assert latency_summary([])["mean"] is None
 
 
 def test_ideal_speedup_formula():
