@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bluevla.clients import synthetic
 from bluevla.clients.geometry import world_to_ego
 from bluevla.clients.protocol import encode_png
 
@@ -59,39 +60,8 @@ def frames_from_dir(directory: str | Path, limit: int | None = None) -> list[Loa
 
 
 def synthetic_frames(count: int, image_size: tuple[int, int], seed: int = 0) -> list[LoadFrame]:
-    """`count` road-like camera frames (random sky and ground colours and horizon, a road bending left or right,
-    dashed centre line, a few vehicles as boxes, sensor noise) with speeds in [0, 15) m/s and target points
-    curving left or right, so that the gate sees varied inputs. The same seed gives the same frames."""
-    height, width = image_size
-    rng = np.random.default_rng(seed)  # pictures
-    kinematics = np.random.default_rng([seed, 1])  # speeds and targets: the same at every image size
-    rows = np.arange(height)[:, None]
-    cols = np.arange(width)[None, :]
-    frames = []
-    for _ in range(count):
-        horizon = int(height * rng.uniform(0.3, 0.55))
-        image = np.empty((height, width, 3), np.uint8)
-        image[:horizon] = rng.integers(80, 220, size=3)  # sky
-        image[horizon:] = rng.integers(30, 110, size=3)  # ground
-        depth = np.clip((rows - horizon) / max(height - horizon, 1), 0.0, 1.0)  # 0 at the horizon, 1 at the bottom
-        centre = width / 2 + rng.uniform(-0.1, 0.1) * width * (1 - depth) ** 2
-        half = 0.02 * width + 0.45 * width * depth
-        road = (np.abs(cols - centre) < half) & (rows >= horizon)
-        image[road] = rng.integers(80, 120)
-        dashes = road & (np.abs(cols - centre) < 2 + 0.004 * width) & ((rows // 12) % 2 == 0)
-        image[dashes] = 235
-        for _ in range(int(rng.integers(0, 4))):  # vehicles ahead, bigger when nearer
-            top = int(rng.integers(horizon + 5, max(horizon + 6, height - height // 10)))
-            size = 8 + (top - horizon) // 3
-            left = int(rng.integers(0, max(1, width - size)))
-            image[top:top + size // 2, left:left + size] = rng.integers(0, 256, size=3)
-        image = np.clip(image.astype(np.int16) + rng.integers(0, 10, size=image.shape), 0, 255).astype(np.uint8)
-        speed = float(kinematics.uniform(0.0, 15.0))
-        lateral = float(kinematics.uniform(-3.0, 3.0))
-        targets = np.array([[kinematics.uniform(5.0, 15.0), lateral / 2], [kinematics.uniform(20.0, 35.0), lateral]],
-                           np.float32)
-        frames.append(LoadFrame(image, speed, targets))
-    return frames
+    """`count` road-like frames of `image_size` (H, W) from `bluevla.clients.synthetic`, as load-test frames."""
+    return [LoadFrame(f.image, f.speed, f.target_points) for f in synthetic.synthetic_frames(count, seed, image_size)]
 
 
 def sim_available() -> bool:
