@@ -37,6 +37,14 @@ def binomial_upper_tail(k: int, n: int) -> float:
     return float(Fraction(sum(math.comb(n, i) for i in range(k, n + 1)), 2**n))
 
 
+def success_rate_delta(lang_successes: int, n_lang: int, direct_successes: int, n_direct: int) -> Fraction:
+    """Δ = mean SR_lang − mean SR_direct of one route, exactly; every record is one 0/1 sample (for paired seeds
+    this is the mean over seeds of SR_lang − SR_direct). The route label (`labels.py`) and the threshold method use it."""
+    if n_lang < 1 or n_direct < 1:
+        raise ValueError(f"a route needs samples in both modes, got {n_lang} language and {n_direct} direct")
+    return Fraction(lang_successes, n_lang) - Fraction(direct_successes, n_direct)
+
+
 def threshold_category(delta: Fraction, margin: Fraction = DEFAULT_MARGIN) -> str:
     if delta > margin:
         return "helpful"
@@ -69,7 +77,7 @@ class RouteImpact:
 
     @property
     def delta(self) -> Fraction:
-        return Fraction(self.lang_successes, self.n_lang) - Fraction(self.direct_successes, self.n_direct)
+        return success_rate_delta(self.lang_successes, self.n_lang, self.direct_successes, self.n_direct)
 
     @property
     def n_plus(self) -> int:  # pairs: language succeeds, direct fails
@@ -167,5 +175,6 @@ __all__ = [
     "binomial_upper_tail",
     "format_impact",
     "sign_test_category",
+    "success_rate_delta",
     "threshold_category",
 ]

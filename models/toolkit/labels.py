@@ -1,7 +1,7 @@
 """Gate training labels from closed-loop outcomes and recorded features (BLUE, no human labels).
 
-1. Route label y_r = 1 if mean over seeds of (SR_lang − SR_direct) > τ (0.10), else 0; computed as the mean success
-   of the language-mode records minus that of the direct-mode records (the same thing for paired seeds), exactly.
+1. Route label y_r = 1 if mean over seeds of (SR_lang − SR_direct) > τ (0.10), else 0; Δ is the language-impact
+   analysis's (`bluevla.models.toolkit.impact.success_rate_delta`), compared exactly.
    A route without records in both modes gets no label and none of its frames are used.
 2. Frame label = y_r inside the route's critical regions (`bluevla.models.toolkit.label_regions`), 0 outside. A route with y_r = 1
    and no critical cell (no cross-mode difference to locate) contributes route-granularity rows only.
@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from bluevla.models.toolkit.impact import success_rate_delta
 from bluevla.models.toolkit.label_regions import CHANNELS, Track, find_critical_regions
 from bluevla.models.toolkit.outcomes import RouteOutcome, load_manifest, load_results, route_key
 
@@ -115,7 +116,7 @@ def route_labels(runs: list[RunData], tau: float) -> tuple[dict[str, dict[str, A
         if not lang or not direct:
             unlabeled[key] = "no language-mode record" if not lang else "no direct-mode record"
             continue
-        delta = Fraction(sum(lang), len(lang)) - Fraction(sum(direct), len(direct))
+        delta = success_rate_delta(sum(lang), len(lang), sum(direct), len(direct))
         labels[key] = {"label": int(delta > threshold), "delta": float(delta),
                        "n_language": len(lang), "n_direct": len(direct)}
     return labels, unlabeled

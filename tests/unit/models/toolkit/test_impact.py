@@ -7,7 +7,13 @@ from fractions import Fraction
 import pytest
 from outcome_builders import seed_outcomes, write_manifest
 
-from bluevla.models.toolkit.impact import analyze_impact, binomial_upper_tail, sign_test_category, threshold_category
+from bluevla.models.toolkit.impact import (
+    analyze_impact,
+    binomial_upper_tail,
+    sign_test_category,
+    success_rate_delta,
+    threshold_category,
+)
 
 
 def test_binomial_tail_by_hand():
@@ -25,6 +31,15 @@ def test_threshold_rule_is_strict_and_exact():
     assert 0.4 - 0.3 > 0.1
     assert threshold_category(Fraction(4, 10) - Fraction(3, 10)) == "neutral"
     assert threshold_category(Fraction(-1, 10)) == "neutral"
+
+
+def test_success_rate_delta_is_exact():
+    assert success_rate_delta(2, 3, 1, 3) == Fraction(1, 3)
+    assert success_rate_delta(4, 10, 3, 10) == Fraction(1, 10)  # exactly τ, not 0.10000000000000003
+    assert success_rate_delta(1, 2, 2, 3) == Fraction(-1, 6)  # unequal sample counts: mean per mode
+    assert success_rate_delta(0, 1, 1, 1) == -1
+    with pytest.raises(ValueError, match="both modes"):
+        success_rate_delta(1, 1, 0, 0)
 
 
 def test_sign_test_rule():
