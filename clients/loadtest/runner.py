@@ -25,9 +25,9 @@ from bluevla.clients.http_client import AsyncHttpPolicy
 from bluevla.clients.loadtest.frames import LoadFrame
 from bluevla.clients.loadtest.stats import PassRecord, compare_passes, paired_ideal_speedup, poisson_arrivals
 from bluevla.clients.policy_client import ClientError, http_base
+from bluevla.clients.protocol import MODES, Mode
 from bluevla.clients.ws_client import AsyncWebsocketPolicy
 
-MODES = ("gate", "language", "direct")
 _FRAMES_LINE = re.compile(r'^bluevla_frames_total\{[^}]*branch="(\w+)"[^}]*\}\s+([0-9.eE+-]+)$', re.M)
 
 
@@ -47,7 +47,7 @@ class LoadtestConfig:
     timeout_s: float = 60.0  # per reply
     ready_timeout_s: float = 120.0  # wait-for-ready on connect
     seed: int = 0  # Poisson schedule seed (the same in every pass)
-    modes: tuple[str, ...] = MODES
+    modes: tuple[Mode, ...] = MODES  # passes, in the order each round sends them
 
     def check(self) -> None:
         if self.protocol not in ("http", "ws"):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from bluevla.clients.protocol import MODES
     from bluevla.clients.sim.scenarios import SCENARIOS  # numpy only: highway-env is imported when a run starts
 
     p = subparsers.add_parser(
@@ -21,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--first-episode", dest="first_episode", type=int, default=0,
                    help="index of the first route: the same index is the same route in every mode and seed [0]")
     p.add_argument("--seed", type=int, default=0, help="run seed: the traffic on every route [0]")
-    p.add_argument("--mode", default="gate", choices=("gate", "language", "direct"), help="decision mode [gate]")
+    p.add_argument("--mode", default="gate", choices=MODES, help="decision mode [gate]")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--max-steps", dest="max_steps", type=int, help="agent steps per route at most (5 per "
                    "simulated second); reaching it ends the route as a timeout [the route's time limit]")

@@ -19,6 +19,7 @@ import numpy as np
 
 from bluevla.clients.controller import Control, PIDController
 from bluevla.clients.geometry import ego_to_world
+from bluevla.clients.protocol import branch_name
 from bluevla.clients.sim.results import STATUS_AGENT_CRASHED, STATUS_COMPLETED, RouteResult
 from bluevla.clients.sim.route import target_points
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
@@ -193,8 +194,7 @@ def _video_frame(u: Any, image: np.ndarray, log: StepLog, reply: dict, route: An
     def to_pixels(points: np.ndarray) -> np.ndarray:
         return np.array([surface.pos2pix(float(x), float(y)) for x, y in points], dtype=np.float64) * [scale_x, scale_y]
 
-    decision = "language" if log.language else "direct"
-    lines = [f"{mode} | gate p={log.gate_prob:.2f} -> {decision} | {log.speed:.1f} m/s | frame {log.frame} | "
+    lines = [f"{mode} | gate p={log.gate_prob:.2f} -> {branch_name(log.language)} | {log.speed:.1f} m/s | frame {log.frame} | "
              f"route {log.completion:.0f}% | {log.client_ms:.0f} ms"]
     if log.text:
         lines.append(log.text)

@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from bluevla.clients.latency import latency_summary
+from bluevla.clients.protocol import MODES, Mode
 from bluevla.clients.sim.results import manifest_entry, results_document, update_manifest, write_json
 
-MODES = ("gate", "language", "direct")
 PROTOCOLS = ("http", "ws")
 
 
@@ -30,7 +30,7 @@ class SimSettings:
     out: Path  # output folder
     episodes: int = 1  # routes to drive: episode indices first_episode … first_episode + episodes − 1
     seed: int = 0  # run seed: traffic of every route
-    mode: str = "gate"  # gate | language | direct
+    mode: Mode = "gate"  # gate | language | direct
     max_steps: int | None = None  # per route; reaching it ends the route as a timeout
     record: bool = False  # ask the service to record gate features of every frame
     video: Path | None = None  # .gif / .mp4 of the first route

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-DEFAULT_THRESHOLD = 0.66
+from bluevla.clients.protocol import DEFAULT_THRESHOLD
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -19,7 +19,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     imp.add_argument("checkpoint", type=Path, help="blue_simlingo_gate.pt (SHA256SUMS / .json beside it are checked)")
     imp.add_argument("--out", type=Path, required=True, help="GATE.onnx (GATE.json is written beside it)")
     imp.add_argument("--threshold", type=float, default=None,
-                     help="decision threshold (default: the release metadata's, else 0.66)")
+                     help=f"decision threshold (default: the release metadata's, else {DEFAULT_THRESHOLD})")
     imp.add_argument("--sha256", default=None, help="expected sha256 of the checkpoint (besides files next to it)")
     imp.add_argument("--check-inputs", type=Path, default=None,
                      help="hidden states to check ONNX vs torch on: features DIR, .npy or .npz with 'hidden'")

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from bluevla.clients.protocol import DEFAULT_THRESHOLD  # used when the release metadata names no threshold
 from bluevla.models.toolkit.gate_export import GateMLP, export_gate, sha256_file
 
-DEFAULT_THRESHOLD = 0.66  # BLUE's recommended threshold when the release metadata does not say
 STATE_KEYS = ("classifier.0.weight", "classifier.0.bias", "classifier.3.weight", "classifier.3.bias")
 
 
@@ -153,7 +153,7 @@ def build_gate_module(ckpt: BlueCheckpoint) -> GateMLP:
 
 
 def release_threshold(path: Path) -> float:
-    """The release metadata's recommended threshold (<stem>.json), else 0.66."""
+    """The release metadata's recommended threshold (<stem>.json), else BLUE's θ (DEFAULT_THRESHOLD, 0.66)."""
     meta_file = path.with_suffix(".json")
     if meta_file.is_file():
         value = json.loads(meta_file.read_text()).get("recommended_threshold")

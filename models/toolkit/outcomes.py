@@ -24,8 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from bluevla.clients.leaderboard import is_success
-
-RUN_MODES: tuple[str, ...] = ("language", "direct", "gate")
+from bluevla.clients.protocol import MODES, Mode
 
 _ROUTE_SCENARIO = re.compile(r"^RouteScenario_(\d+)(?:_rep\d+)?$")
 _REPETITION = re.compile(r"_rep\d+$")
@@ -199,7 +198,7 @@ def load_route_scenarios(directory: str | Path) -> dict[str, str]:
 class Run:
     """One closed-loop run listed in a manifest."""
 
-    mode: str  # language | direct | gate
+    mode: Mode  # language | direct | gate
     seed: int
     results: Path  # leaderboard result file (resolved against the manifest's folder)
     features: Path | None  # recorded feature directory, or None
@@ -222,8 +221,8 @@ def load_manifest(path: str | Path) -> list[Run]:
         where = f"runs[{i}]"
         if not isinstance(raw, dict):
             raise _field_error(path, where, "expected an object")
-        if raw.get("mode") not in RUN_MODES:
-            raise _field_error(path, f"{where}.mode", f"expected one of {list(RUN_MODES)}, got {raw.get('mode')!r}")
+        if raw.get("mode") not in MODES:
+            raise _field_error(path, f"{where}.mode", f"expected one of {list(MODES)}, got {raw.get('mode')!r}")
         seed = raw.get("seed")
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise _field_error(path, f"{where}.seed", f"expected an integer, got {seed!r}")
