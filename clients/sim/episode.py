@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 
 from bluevla.clients.controller import Control, PIDController
+from bluevla.clients.geometry import ego_to_world
+from bluevla.clients.protocol import branch_name
 from bluevla.clients.sim.results import STATUS_AGENT_CRASHED, STATUS_COMPLETED, RouteResult
 from bluevla.clients.sim.route import target_points
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
@@ -109,13 +111,6 @@ def fit_frame(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return out
 
 
-def ego_to_world(points: np.ndarray, xy: np.ndarray, heading: float) -> np.ndarray:
-    """Ego frame (k, 2) (x forward, y left) → highway-env world (k, 2)."""
-    p = np.asarray(points, dtype=np.float64)
-    c, s = np.cos(heading), np.sin(heading)
-    return np.stack([xy[0] + p[:, 0] * c + p[:, 1] * s, xy[1] + p[:, 0] * s - p[:, 1] * c], axis=1)
-
-
 def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: str, route_id: str,
                 infer: Callable[[dict], dict], camera_hw: tuple[int, int], max_steps: int | None = None,
                 record: bool = False, rules: Rules | None = None, video: bool = False,
@@ -199,8 +194,7 @@ def _video_frame(u: Any, image: np.ndarray, log: StepLog, reply: dict, route: An
     def to_pixels(points: np.ndarray) -> np.ndarray:
         return np.array([surface.pos2pix(float(x), float(y)) for x, y in points], dtype=np.float64) * [scale_x, scale_y]
 
-    decision = "language" if log.language else "direct"
-    lines = [f"{mode} | gate p={log.gate_prob:.2f} -> {decision} | {log.speed:.1f} m/s | frame {log.frame} | "
+    lines = [f"{mode} | gate p={log.gate_prob:.2f} -> {branch_name(log.language)} | {log.speed:.1f} m/s | frame {log.frame} | "
              f"route {log.completion:.0f}% | {log.client_ms:.0f} ms"]
     if log.text:
         lines.append(log.text)

@@ -23,9 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-RUN_MODES: tuple[str, ...] = ("language", "direct", "gate")
-SUCCESS_STATUSES: tuple[str, ...] = ("Completed", "Perfect")
-IGNORED_FOR_SUCCESS: tuple[str, ...] = ("min_speed_infractions",)  # Bench2Drive does not count these
+from bluevla.clients.leaderboard import is_success
+from bluevla.clients.protocol import MODES, Mode
 
 _ROUTE_SCENARIO = re.compile(r"^RouteScenario_(\d+)(?:_rep\d+)?$")
 _REPETITION = re.compile(r"_rep\d+$")
@@ -44,13 +43,6 @@ def parse_location(message: str) -> tuple[float, float, float] | None:
     """(x, y, z) world metres from a leaderboard infraction message, or None when it names no location."""
     match = _LOCATION.search(message)
     return None if match is None else (float(match.group(1)), float(match.group(2)), float(match.group(3)))
-
-
-def is_success(status: str, infractions: dict[str, tuple[str, ...]]) -> bool:
-    """Bench2Drive: status Completed or Perfect and every infraction list but min_speed_infractions empty."""
-    if status not in SUCCESS_STATUSES:
-        return False
-    return not any(messages for kind, messages in infractions.items() if kind not in IGNORED_FOR_SUCCESS)
 
 
 @dataclass(frozen=True)
@@ -206,7 +198,7 @@ def load_route_scenarios(directory: str | Path) -> dict[str, str]:
 class Run:
     """One closed-loop run listed in a manifest."""
 
-    mode: str  # language | direct | gate
+    mode: Mode  # language | direct | gate
     seed: int
     results: Path  # leaderboard result file (resolved against the manifest's folder)
     features: Path | None  # recorded feature directory, or None
@@ -229,8 +221,8 @@ def load_manifest(path: str | Path) -> list[Run]:
         where = f"runs[{i}]"
         if not isinstance(raw, dict):
             raise _field_error(path, where, "expected an object")
-        if raw.get("mode") not in RUN_MODES:
-            raise _field_error(path, f"{where}.mode", f"expected one of {list(RUN_MODES)}, got {raw.get('mode')!r}")
+        if raw.get("mode") not in MODES:
+            raise _field_error(path, f"{where}.mode", f"expected one of {list(MODES)}, got {raw.get('mode')!r}")
         seed = raw.get("seed")
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise _field_error(path, f"{where}.seed", f"expected an integer, got {seed!r}")
@@ -256,7 +248,6 @@ __all__ = [
     "ResultFile",
     "RouteOutcome",
     "Run",
-    "is_success",
     "load_manifest",
     "load_results",
     "load_route_scenarios",
