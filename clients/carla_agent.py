@@ -11,7 +11,8 @@ yaw = compass − π/2. The service's ego frame is x forward, y left, metres (`b
 
 Run it (leaderboard / Bench2Drive): `TEAM_AGENT=clients/carla_agent.py`, `TEAM_CONFIG` a JSON file with
 {"url": ..., "protocol": "ws"|"http", "mode": "gate"|"language"|"direct"} (or empty: `BLUEVLA_URL`,
-`BLUEVLA_PROTOCOL`, `BLUEVLA_MODE` environment variables, defaults below). See the README ("Client library / CARLA").
+`BLUEVLA_PROTOCOL`, `BLUEVLA_MODE` environment variables, defaults below). See docs/simulator.md, "CARLA
+leaderboard agent".
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def simlingo_sensors() -> list[dict[str, Any]]:
     tick = 1.0 / SENSOR_HZ
     zero = {"x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0}
     return [
-        {"type": "sensor.camera.rgb", "id": CAMERA_ID, **zero, "x": -1.5, "z": 2.0, "width": 1024, "height": 512, "fov": 110},
+        {"type": "sensor.camera.rgb", "id": CAMERA_ID, **zero, "x": -1.5, "z": 2.0,
+         "width": 1024, "height": 512, "fov": 110},
         {"type": "sensor.other.imu", "id": IMU_ID, **zero, "sensor_tick": tick},
         {"type": "sensor.other.gnss", "id": GNSS_ID, **zero, "sensor_tick": tick},
         {"type": "sensor.speedometer", "id": SPEED_ID, "reading_frequency": SENSOR_HZ},
@@ -111,7 +113,8 @@ class Step:
 class CarlaDriver:
     """Sensor dict → observation → service reply → controller. One instance drives one route."""
 
-    def __init__(self, policy: PolicyClient, *, mode: str = "gate", route_id: str = "carla", controller: PIDController | None = None):
+    def __init__(self, policy: PolicyClient, *, mode: str = "gate", route_id: str = "carla",
+                 controller: PIDController | None = None):
         self.policy = policy
         self.mode = mode
         self.route_id = route_id
@@ -147,7 +150,8 @@ class CarlaDriver:
             "mode": self.mode,
             "route_id": self.route_id,
             "frame": self._frame,
-            "ego": {"x": float(ego_xy[0]), "y": float(ego_xy[1]), "yaw": yaw, "speed": speed, "acceleration": float(imu[0])},
+            "ego": {"x": float(ego_xy[0]), "y": float(ego_xy[1]), "yaw": yaw, "speed": speed,
+                    "acceleration": float(imu[0])},
         }
         return obs, speed
 
@@ -156,8 +160,9 @@ class CarlaDriver:
         self._frame += 1
         try:
             reply = self.policy.infer(obs)
-        except Exception as exc:  # noqa: BLE001 - any failure of the service means: stop the car this tick
-            brake = Control(steer=0.0, throttle=0.0, brake=True, desired_speed=0.0, lookahead_index=0, heading_error_deg=0.0)
+        except Exception as exc:  # any failure of the service means: stop the car this tick
+            brake = Control(steer=0.0, throttle=0.0, brake=True, desired_speed=0.0, lookahead_index=0,
+                            heading_error_deg=0.0)
             return Step(brake, obs["target_points"], speed, None, "", f"{type(exc).__name__}: {exc}")
         control = self.controller.control(np.asarray(reply["route"]), np.asarray(reply["speed_wps"]), speed)
         return Step(control, obs["target_points"], speed, bool(reply.get("language")), reply.get("text") or "", None)

@@ -1,6 +1,6 @@
 """SimLingo's PID controller: predicted `route` and `speed_wps` (ego frame) → steer, throttle, brake.
 
-Logic and gains follow SimLingo's CARLA agent (DESIGN.md, "Control"). Inputs are in the protocol's ego
+Logic and gains follow SimLingo's CARLA agent (docs/design.md, "Control"). Inputs are in the protocol's ego
 frame: metres, x forward, **y left**. Outputs use CARLA's `VehicleControl` convention:
 
 - `steer` in [-1, 1], **positive = turn right** (CARLA), so a route bending left (y > 0) gives steer < 0.

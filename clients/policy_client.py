@@ -21,7 +21,14 @@ from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 
-from bluevla.clients.protocol import CONTENT_TYPE_JSON, CONTENT_TYPE_MSGPACK, ProtocolError, observation_to_wire, packb, parse_result
+from bluevla.clients.protocol import (
+    CONTENT_TYPE_JSON,
+    CONTENT_TYPE_MSGPACK,
+    ProtocolError,
+    observation_to_wire,
+    packb,
+    parse_result,
+)
 
 WS_PATH = "/v1/ws"
 ACT_PATH = "/v1/act"
@@ -135,7 +142,8 @@ async def wait_for_ready_async(url: str, timeout_s: float = 60.0, poll_s: float 
     """`wait_for_ready` for asyncio callers."""
     deadline = time.monotonic() + timeout_s
     last = "no answer"
-    async with httpx.AsyncClient(base_url=http_base(url), timeout=min(5.0, max(timeout_s, 0.1)), trust_env=False) as client:
+    timeout = min(5.0, max(timeout_s, 0.1))
+    async with httpx.AsyncClient(base_url=http_base(url), timeout=timeout, trust_env=False) as client:
         while True:
             try:
                 response = await client.get(READY_PATH)

@@ -44,7 +44,8 @@ class ProtocolError(ValueError):
 
     def __init__(self, kind: str, message: str, field: str | None = None, status: int = 422):
         super().__init__(f"{field}: {message}" if field else message)
-        self.kind = kind  # malformed_json | malformed_msgpack | missing_field | invalid_field | unknown_mode | invalid_image
+        # malformed_json | malformed_msgpack | missing_field | invalid_field | unknown_mode | invalid_image | …
+        self.kind = kind
         self.field = field
         self.message = message
         self.status = status  # HTTP status the service answers with

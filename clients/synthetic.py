@@ -1,6 +1,6 @@
 """Deterministic synthetic front-camera frames: a road, a dashed centre line and a few vehicles, with speeds and
-target points. The one synthesiser: the load test sends these frames, and `bluevla.models.synthetic` re-exports
-them for the default gate's calibration, warm-up and bench-model (the same seed gives the same frames, so runs and
+target points. The one synthesiser: the load test sends these frames, and the models use them for the default
+gate's calibration and bench-model (the same seed gives the same frames, so runs and
 strategies are compared on equal input).
 
 Pure numpy. Pictures and kinematics draw from separate generators, so speeds and target points of a seed are the

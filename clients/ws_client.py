@@ -71,7 +71,8 @@ def _decode_metadata(message: bytes | str) -> dict:
 class WebsocketPolicy(PolicyClient):
     """Blocking WebSocket policy client (one connection, one frame in flight)."""
 
-    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0, ready_url: str | None = None):
+    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
+                 ready_url: str | None = None):
         """`ready_url`: where /readyz lives when not on the WebSocket's host:port (default: the same)."""
         self.uri, self.base_url = ws_endpoint(url), http_base(ready_url or url)
         self.timeout_s, self.ready_timeout_s = timeout_s, ready_timeout_s
@@ -130,7 +131,8 @@ class WebsocketPolicy(PolicyClient):
 class AsyncWebsocketPolicy:
     """asyncio WebSocket policy client; open with `await AsyncWebsocketPolicy.open(url)`."""
 
-    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0, ready_url: str | None = None):
+    def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
+                 ready_url: str | None = None):
         self.uri, self.base_url = ws_endpoint(url), http_base(ready_url or url)
         self.timeout_s, self.ready_timeout_s = timeout_s, ready_timeout_s
         self._ws: websockets.asyncio.client.ClientConnection | None = None

@@ -24,7 +24,7 @@ def load_policy(
     device: str = "auto",
     strategy: str = "fused",
     **gate_params,
-) -> "Policy":
+) -> Policy:
     """A ready policy: backbone (preset name or directory) + gate (ONNX file, a baseline kind, or the default).
 
     With `gate_kind="mlp"` and no `gate`, the embedded default gate is built: untrained, its threshold

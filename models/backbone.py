@@ -75,7 +75,8 @@ class SimLingoBackbone(nn.Module):
         self.vlm = InternVLForConditionalGeneration(_hf_config(cfg, self.image_token_id))
         d = cfg.language.hidden_size
         h1, h2 = cfg.target_point_hidden
-        self.target_point_mlp = nn.Sequential(nn.Linear(2, h1), nn.ReLU(), nn.Linear(h1, h2), nn.ReLU(), nn.Linear(h2, d))
+        self.target_point_mlp = nn.Sequential(
+            nn.Linear(2, h1), nn.ReLU(), nn.Linear(h1, h2), nn.ReLU(), nn.Linear(h2, d))
         self.action_queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)  # (30, d): 20 path, 10 speed
         self.path_head = nn.Sequential(nn.Linear(d, 512), nn.SiLU(), nn.Linear(512, 256), nn.SiLU(), nn.Linear(256, 2))
         self.speed_head = nn.Sequential(nn.Linear(d, 256), nn.SiLU(), nn.Linear(256, 2))

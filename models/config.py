@@ -1,7 +1,7 @@
 """Backbone configuration: SimLingo's shape (InternVL2-1B = InternViT → pixel shuffle → projector → Qwen2).
 
 A `BackboneConfig` fully determines a backbone's architecture; with a seed it determines its weights too.
-Presets are built here, never downloaded. Numbers are SimLingo's / InternVL2-1B's (see DESIGN.md).
+Presets are built here, never downloaded. Numbers are SimLingo's / InternVL2-1B's (docs/design.md).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ class BackboneConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "BackboneConfig":
+    def from_dict(cls, data: dict[str, Any]) -> BackboneConfig:
         data = dict(data)
         try:
             vision = VisionConfig(**data.pop("vision"))

@@ -44,7 +44,7 @@ class _NoGate:
 
 
 def calibration_frames(n_frames: int) -> list:
-    from bluevla.models.synthetic import synthetic_frames
+    from bluevla.clients.synthetic import synthetic_frames
 
     return synthetic_frames(n_frames, seed=CALIBRATION_SEED)
 

@@ -3,7 +3,8 @@
 A row holds the gate's input (the hidden state at the last prompt token, (d,) float32) and what the request said
 about the frame (route, seed, frame index, ego pose and motion as the client sent them) plus what the server did
 (mode asked for, gate probability, decision, branch taken). Labels are built later from these rows and the
-closed-loop outcomes (`bluevla.models.toolkit.labels`); calibration reads `gate_prob` (`bluevla.models.toolkit.gate_calibrate`).
+closed-loop outcomes (`bluevla.models.toolkit.labels`); calibration reads `gate_prob`
+(`bluevla.models.toolkit.gate_calibrate`).
 
 Durability: rows are buffered in memory and written `shard_rows` at a time, or as soon as the oldest buffered
 row is `max_age_s` old (checked on each write). Each shard is written under a
@@ -126,7 +127,7 @@ class FeatureRecorder:
                 self._write_shard_locked()
                 self._closed = True
 
-    def __enter__(self) -> "FeatureRecorder":
+    def __enter__(self) -> FeatureRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -22,8 +22,17 @@ from bluevla.models.gate import Gate, GateContext, check_gate_fits
 from bluevla.models.prefill import Prefill, fused_prefill
 from bluevla.models.preprocess import preprocess
 from bluevla.models.prompt import PromptBuilder, prompt_embeddings
-from bluevla.models.types import (STAGES, Decision, Frame, ModelInfo, OnGate, OnToken, StageTimings, branch_name,
-                                  raise_if_cancelled)
+from bluevla.models.types import (
+    STAGES,
+    Decision,
+    Frame,
+    ModelInfo,
+    OnGate,
+    OnToken,
+    StageTimings,
+    branch_name,
+    raise_if_cancelled,
+)
 
 CAMERA_SIZE = (512, 1024)  # (H, W) of SimLingo's front camera
 

@@ -46,7 +46,8 @@ def choose_grid(width: int, height: int, max_tiles: int, tile: int) -> tuple[int
     """(cols, rows) with cols·rows ≤ max_tiles whose aspect ratio is closest to the image's (InternVL's rule)."""
     aspect = width / height
     grids = sorted(
-        {(c, r) for n in range(1, max_tiles + 1) for c in range(1, n + 1) for r in range(1, n + 1) if c * r <= max_tiles},
+        {(c, r) for n in range(1, max_tiles + 1) for c in range(1, n + 1) for r in range(1, n + 1)
+         if c * r <= max_tiles},
         key=lambda g: g[0] * g[1],
     )
     best, best_diff = (1, 1), float("inf")

@@ -56,7 +56,7 @@ class RecordingPolicy:
             try:
                 self.recorder.write(decision.hidden, recording_row(frame, decision))
                 self.frames_recorded += 1
-            except Exception:  # noqa: BLE001 - a full disk loses the row, not the client's answer
+            except Exception:  # a full disk loses the row, not the client's answer
                 log.exception("recording features for request %s failed", frame.tags.request_id)
                 if self.on_error is not None:
                     self.on_error()

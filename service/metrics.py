@@ -1,9 +1,10 @@
 """Prometheus metrics, the only module that creates Prometheus objects. One registry per app, base units,
 explicit buckets; the policy hands back plain timings (ms) and this module converts them.
 
-Names (DESIGN.md): request latency per branch, stage latency, frames per branch, language-activation ratio and FPS
-over sliding windows, gate probability, generated tokens, time to first token, inter-token latency, running and
-waiting requests, rejections, errors, client disconnects, model info. No session or route ids as labels.
+Names (docs/design.md, "Metrics"): request latency per branch, stage latency, frames per branch,
+language-activation ratio and FPS over sliding windows, gate probability, generated tokens, time to first token,
+inter-token latency, running and waiting requests, rejections, errors, client disconnects, model info. No session
+or route ids as labels.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 from bluevla.models.types import STAGES, Decision

@@ -73,14 +73,15 @@ async def act(request: Request) -> Response:
         body = await _read_body(request, state.settings.max_body_bytes)
         obs = parse_body(body, binary=binary, record_enabled=state.settings.record is not None)
         loop = asyncio.get_running_loop()
-        job = Job(to_frame(obs, rid), loop, request_id=rid, received=received, events=asyncio.Queue() if stream else None)
+        job = Job(to_frame(obs, rid), loop, request_id=rid, received=received,
+                  events=asyncio.Queue() if stream else None)
         state.worker.submit(job)
         if stream:
             return await _stream(state, request, job)
         decision = await wait_for_job(state, job, _http_disconnect(request))
     except ClientGone:
         return Response(status_code=499)  # nobody is listening; the status only shows in the access log
-    except Exception as exc:  # noqa: BLE001 - every failure becomes a counted JSON error
+    except Exception as exc:  # every failure becomes a counted JSON error
         return _error_response(state, exc, rid)
     state.metrics.observe_frame(decision, job.elapsed_s())
     reply = build_reply(job, decision, binary=binary)
@@ -126,7 +127,7 @@ async def _stream(state: Any, request: Request, job: Job) -> Response:
             finished = True
             try:
                 decision = job.future.result()
-            except Exception as exc:  # noqa: BLE001 - failed after the gate: the error is the last event
+            except Exception as exc:  # failed after the gate: the error is the last event
                 _, body, _ = describe_error(state, exc, job.request_id)
                 yield _sse("error", body)
                 return

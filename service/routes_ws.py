@@ -70,7 +70,7 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
                     state.metrics.disconnect()
                     return
                 decision = await job.future
-            except Exception as exc:  # noqa: BLE001 - in-band error, the session continues
+            except Exception as exc:  # in-band error, the session continues
                 await _send_error(ws, state, exc, rid, as_msgpack)
                 continue
             state.metrics.observe_frame(decision, job.elapsed_s())

@@ -17,7 +17,8 @@ class Settings(BaseSettings):
     # the policy (passed to models.load_policy)
     backbone: str = "tiny"  # preset name (tiny | simlingo-1b) or a saved backbone directory
     gate: str | None = None  # gate .onnx file; None: the backbone's default gate
-    threshold: float | None = None  # mlp/random: language iff p >= threshold; kinematic kinds: the feature threshold (their units)
+    # mlp/random: language iff p >= threshold; kinematic kinds: the feature threshold, in the feature's units
+    threshold: float | None = None
     gate_kind: str = "mlp"  # mlp | random | speed | acceleration | steering | always | never
     seed: int = 0  # seed for presets built from a config (tiny) and for the random gate
     device: str = "auto"  # torch device for the backbone: auto (CUDA when present) | cpu | cuda | cuda:N
@@ -40,7 +41,7 @@ class Settings(BaseSettings):
 
 
     @model_validator(mode="after")
-    def _threshold_fits_the_gate_kind(self) -> "Settings":
+    def _threshold_fits_the_gate_kind(self) -> Settings:
         """A probability for mlp/random gates; kinematic gates take it in their feature's units (m/s, m/s², …)."""
         t = self.threshold
         if t is not None and self.gate_kind in ("mlp", "random") and not 0.0 <= t <= 1.0:

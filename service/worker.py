@@ -120,7 +120,7 @@ class InferenceWorker:
                 policy.warmup()  # one frame through every branch, before /readyz says 200
                 self.policy, self.info = policy, policy.info()
                 self.metrics.set_model(self.info.backbone, self.info.gate.sha256, float(policy.threshold))
-            except BaseException as exc:  # noqa: BLE001 - reported through /readyz and the start-up log
+            except BaseException as exc:  # reported through /readyz and the start-up log
                 log.exception("loading or warming up the policy failed")
                 self.failure = exc
                 if on_failure is not None:
@@ -180,7 +180,7 @@ class InferenceWorker:
                 error = exc
             except ValueError as exc:
                 error = input_error(exc)
-            except Exception as exc:  # noqa: BLE001 - one bad frame must not kill the worker
+            except Exception as exc:  # one bad frame must not kill the worker
                 log.exception("inference failed for request %s", job.request_id)
                 error = exc
             # not running any more before anyone hears the answer: a scrape right after a reply reads 0

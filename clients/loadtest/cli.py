@@ -21,7 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("--protocol", choices=("http", "ws"), default="http", help="POST /v1/act or /v1/ws")
     p.add_argument("--format", dest="fmt", choices=("msgpack", "json"), default="msgpack", help="HTTP body encoding")
     src = p.add_argument_group("frames")
-    src.add_argument("--frames-dir", help="directory of .png/.jpg/.npy frames (optional NAME.json: speed, target_points)")
+    src.add_argument("--frames-dir",
+                     help="directory of .png/.jpg/.npy frames (optional NAME.json: speed, target_points)")
     src.add_argument("--source", choices=("auto", "sim", "synthetic"), default="auto",
                      help="without --frames-dir: highway-env frames (auto: when installed) or synthesised ones")
     src.add_argument("--distinct-frames", type=int, default=16, help="frames to cycle through (default %(default)s)")
@@ -53,9 +54,9 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from bluevla.clients.loadtest.runner import LoadtestConfig, run_loadtest
     from bluevla.clients.loadtest.frames import as_png, load_frames
     from bluevla.clients.loadtest.report import format_table, write_json, write_plot
+    from bluevla.clients.loadtest.runner import LoadtestConfig, run_loadtest
     from bluevla.clients.policy_client import ServerUnavailable, wait_for_ready
 
     if args.rate is not None and (args.sessions != 1 or args.fps is not None):

@@ -110,4 +110,5 @@ def load_frames(
 
 def as_png(frames: list[LoadFrame]) -> list[LoadFrame]:
     """Arrays → PNG bytes once, up front, so JSON requests do not pay encoding inside the measured latency."""
-    return [f if isinstance(f.image, bytes) else LoadFrame(encode_png(f.image), f.speed, f.target_points) for f in frames]
+    return [f if isinstance(f.image, bytes) else LoadFrame(encode_png(f.image), f.speed, f.target_points)
+            for f in frames]

@@ -39,8 +39,10 @@ def format_table(report: dict) -> str:
                          f"{report['paired_ideal_speedup']:.2f}x")
     for mode, counts in report.get("server_frames", {}).items():
         p = report["passes"][mode]
-        lines.append(f"server /metrics, {mode} pass: {counts['frames']:.0f} frames ({counts['language_frames']:.0f} language)"
-                     f" vs client {p['frames'] + p['warmup_frames']} ({p['language_frames'] + p['warmup_language_frames']})"
+        client_frames = p["frames"] + p["warmup_frames"]
+        client_language = p["language_frames"] + p["warmup_language_frames"]
+        lines.append(f"server /metrics, {mode} pass: {counts['frames']:.0f} frames "
+                     f"({counts['language_frames']:.0f} language) vs client {client_frames} ({client_language})"
                      " incl. warm-up")
     return "\n".join(lines)
 
@@ -72,7 +74,8 @@ def write_plot(report: dict, path: str | Path) -> None:
             continue
         colour = colours.get(mode)
         mean = report["passes"][mode]["latency_ms"]["mean"]
-        hist_ax.hist(client, bins=bins, histtype="step", linewidth=1.8, color=colour, label=f"{mode} (mean {mean:.0f} ms)")
+        hist_ax.hist(client, bins=bins, histtype="step", linewidth=1.8, color=colour,
+                     label=f"{mode} (mean {mean:.0f} ms)")
         cdf = np.arange(1, client.size + 1) / client.size
         cdf_ax.step(client, cdf, where="post", color=colour, label=f"{mode} client")
         server = np.sort(np.asarray(s["server_ms"], float))

@@ -5,8 +5,9 @@ come) or open-loop Poisson arrivals at `rate` with at most `max_concurrency` fra
 slot; an arrival waits for a free slot). Warm-up frames are sent first, one at a time, and kept out of the
 statistics. A pass is bounded by `frames` (measured frames, all sessions together) or `duration_s`, and every
 request by the client timeout, so a pass always ends. The three passes are interleaved in `rounds` rounds, each
-sending its share of every pass, so that a change in background load during the run hits all three alike. Around each pass the server's /metrics is scraped so the
-report carries the server's own frame and language-frame counts next to the client's.
+sending its share of every pass, so that a change in background load during the run hits all three alike. Around
+each pass the server's /metrics is scraped so the report carries the server's own frame and language-frame counts
+next to the client's.
 """
 
 from __future__ import annotations
@@ -133,7 +134,7 @@ class _PassRunner:
             if measured:
                 self.record.add_error(exc.kind)
             return None
-        except Exception as exc:  # noqa: BLE001 - an unexpected failure is counted, the pass goes on
+        except Exception as exc:  # an unexpected failure is counted, the pass goes on
             if measured:
                 self.record.add_error(type(exc).__name__)
             return None

@@ -12,6 +12,7 @@ import numpy as np
 
 from bluevla.clients.latency import latency_summary
 
+
 def ideal_speedup(activation_ratio: float, mean_direct_ms: float, mean_language_ms: float) -> float:
     """1 / (ρ + (1 − ρ)·T_direct/T_language): the speedup of gating over language-on-every-frame when a gated
     frame costs exactly T_language (language) or T_direct (direct) and nothing else."""

@@ -1,6 +1,6 @@
 # bluevla on GPU: the SimLingo-1B backbone and a trained gate from a volume, one GPU per pod.
 #   kubectl apply -f deploy/k8s/deployment-gpu.yaml   (the Service of service.yaml selects these pods too)
-# Needs the NVIDIA device plugin; the image from deploy/Dockerfile with a CUDA base (README, "Container").
+# Needs the NVIDIA device plugin; the image from deploy/Dockerfile with a CUDA base (docs/deploy.md, "Container").
 apiVersion: apps/v1
 kind: Deployment
 metadata:

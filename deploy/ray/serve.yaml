@@ -1,7 +1,7 @@
 # bluevla on Ray Serve. From the repository root (where `deploy` is importable):
 #   serve run deploy/ray/serve.yaml
 # On a multi-node cluster: the same file, `serve deploy deploy/ray/serve.yaml --address http://HEAD:8265`
-# (README, "Deploy" → "Ray Serve"). Application args are service.settings.Settings fields.
+# (docs/deploy.md, "Ray Serve"). Application args are bluevla.service.settings.Settings fields.
 proxy_location: EveryNode   # one HTTP proxy per node; put a load balancer in front of the nodes
 http_options:
   host: 127.0.0.1           # 0.0.0.0 to accept traffic from other machines

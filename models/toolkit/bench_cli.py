@@ -40,9 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from bluevla.clients.synthetic import synthetic_frames
     from bluevla.models import STRATEGIES, load_policy
     from bluevla.models.reference import ReferencePolicy
-    from bluevla.models.synthetic import synthetic_frames
     from bluevla.models.types import Frame
 
     if args.frames < 1:

@@ -106,8 +106,15 @@ def _train(args: argparse.Namespace) -> int:
     import dataclasses
 
     from bluevla.models.toolkit.gate_export import export_gate
-    from bluevla.models.toolkit.gate_train import (TrainConfig, format_metrics, load_features_with_labels, load_manifest_dataset,
-                             load_npz_dataset, report, train_gate)
+    from bluevla.models.toolkit.gate_train import (
+        TrainConfig,
+        format_metrics,
+        load_features_with_labels,
+        load_manifest_dataset,
+        load_npz_dataset,
+        report,
+        train_gate,
+    )
 
     if args.manifest is not None:
         data, data_source = load_manifest_dataset(args.manifest, tau=args.tau), {"manifest": str(args.manifest)}

@@ -196,7 +196,8 @@ def load_features_with_labels(directory: str | Path, labels_path: str | Path | N
 
 
 def load_manifest_dataset(manifest: str | Path, *, tau: float = 0.10) -> TrainingData:
-    """Labels built from closed-loop outcomes by `bluevla.models.toolkit.labels` (route + frame granularity, cleaned)."""
+    """Labels built from closed-loop outcomes by `bluevla.models.toolkit.labels` (route + frame granularity,
+    cleaned)."""
     from bluevla.models.toolkit.labels import LabelConfig, build_dataset
 
     built = build_dataset(manifest, LabelConfig(tau=tau))

@@ -1,4 +1,4 @@
-"""Language-impact analysis: is language helpful, neutral or harmful on each route (BLUE, DESIGN.md)?
+"""Language-impact analysis: is language helpful, neutral or harmful on each route (BLUE; docs/design.md)?
 
 Per route, over the runs of a manifest (each record of a language-mode or direct-mode run is one sample; gate-mode
 runs are not used here):
@@ -39,7 +39,8 @@ def binomial_upper_tail(k: int, n: int) -> float:
 
 def success_rate_delta(lang_successes: int, n_lang: int, direct_successes: int, n_direct: int) -> Fraction:
     """Δ = mean SR_lang − mean SR_direct of one route, exactly; every record is one 0/1 sample (for paired seeds
-    this is the mean over seeds of SR_lang − SR_direct). The route label (`labels.py`) and the threshold method use it."""
+    this is the mean over seeds of SR_lang − SR_direct). The route label (`labels.py`) and the threshold method
+    use it."""
     if n_lang < 1 or n_direct < 1:
         raise ValueError(f"a route needs samples in both modes, got {n_lang} language and {n_direct} direct")
     return Fraction(lang_successes, n_lang) - Fraction(direct_successes, n_direct)

@@ -3,7 +3,8 @@
 1. Route label y_r = 1 if mean over seeds of (SR_lang − SR_direct) > τ (0.10), else 0; Δ is the language-impact
    analysis's (`bluevla.models.toolkit.impact.success_rate_delta`), compared exactly.
    A route without records in both modes gets no label and none of its frames are used.
-2. Frame label = y_r inside the route's critical regions (`bluevla.models.toolkit.label_regions`), 0 outside. A route with y_r = 1
+2. Frame label = y_r inside the route's critical regions (`bluevla.models.toolkit.label_regions`), 0 outside.
+   A route with y_r = 1
    and no critical cell (no cross-mode difference to locate) contributes route-granularity rows only.
 3. Temporal redundancy cleaning per (run, route), frames in `frame` order: consecutive frames whose hidden states
    have cosine similarity >= 0.99 form a segment of length L; max(2, ⌈L^α⌉) evenly spaced frames of it are kept
@@ -12,7 +13,8 @@
 
 Features: frames of runs (any mode) that have a `features` folder. When several runs share one folder, a run takes
 the rows whose `seed` and `mode` columns match it; a folder of one run gives it all its rows. Frames are matched to
-routes by route key (`bluevla.models.toolkit.outcomes.route_key`), so `RouteScenario_4937_rep0` and `4937` are the same route.
+routes by route key (`bluevla.models.toolkit.outcomes.route_key`), so `RouteScenario_4937_rep0` and `4937` are the
+same route.
 """
 
 from __future__ import annotations

@@ -5,18 +5,20 @@ real `bluevla serve` (started from the full environment) over HTTP and WebSocket
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
 import pytest
+
 from serve_support import serve_process
 
 REPO = Path(__file__).resolve().parents[2]
 HEAVY = ("torch", "transformers", "onnxruntime", "fastapi", "uvicorn", "starlette", "prometheus_client")
 
-CLIENT_SCRIPT = r"""
+CLIENT_SCRIPT = f"HEAVY = {HEAVY!r}\n" + r"""
 import importlib.util, json, sys
 import numpy as np
 from bluevla.clients.http_client import HttpPolicy
@@ -32,19 +34,25 @@ with WebsocketPolicy(url) as ws:
 print(json.dumps({
     "http_route": np.asarray(a["route"]).shape, "ws_route": np.asarray(b["route"]).shape,
     "same": bool(np.allclose(a["route"], b["route"], atol=1e-5)), "branch": [a["branch"], b["branch"]],
-    "heavy_loaded": sorted(m for m in sys.modules if m.split(".")[0] in %r),
-    "heavy_installed": sorted(m for m in %r if importlib.util.find_spec(m) is not None),
+    "heavy_loaded": sorted(m for m in sys.modules if m.split(".")[0] in HEAVY),
+    "heavy_installed": sorted(m for m in HEAVY if importlib.util.find_spec(m) is not None),
 }))
-""" % (HEAVY, HEAVY)
+"""
 
 
 @pytest.fixture(scope="module")
 def base_env(tmp_path_factory):
     """A fresh venv with the wheel of this tree and the base dependencies (from the package index)."""
     tmp = tmp_path_factory.mktemp("base-install")
+    source = tmp / "source"  # a clean copy: a build/ folder in the checkout could carry deleted modules along
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(REPO / name, source / name)
+    for name in ("models", "service", "clients"):
+        shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
     wheels = tmp / "wheels"
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                            "-w", str(wheels), str(REPO)], capture_output=True, text=True, timeout=300)
+                            "-w", str(wheels), str(source)], capture_output=True, text=True, timeout=300)
     assert built.returncode == 0, built.stderr
     (wheel,) = wheels.glob("bluevla-*.whl")
     venv = tmp / "venv"

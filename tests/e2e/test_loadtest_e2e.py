@@ -1,8 +1,9 @@
 """`bluevla loadtest` and the client library against a real `bluevla serve` process (tiny backbone).
 
-The server runs the speed baseline gate (language iff the frame's speed >= its feature threshold, 8 m/s), so the activation ratio of the gate
-pass is known in advance from the synthetic frames' speeds; the report is checked against the server's own
-/metrics (frames and language frames), and the speedup against the ideal speedup from the report's own numbers.
+The server runs the speed baseline gate (language iff the frame's speed >= its feature threshold, 8 m/s), so the
+activation ratio of the gate pass is known in advance from the synthetic frames' speeds; the report is checked
+against the server's own /metrics (frames and language frames), and the speedup against the ideal speedup from the
+report's own numbers.
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ import subprocess
 import httpx
 import numpy as np
 import pytest
-from serve_support import BLUEVLA, serve_process
 
-from bluevla.clients.carla_agent import CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, EARTH_RADIUS_M, CarlaDriver
+from bluevla.clients.carla_agent import CAMERA_ID, EARTH_RADIUS_M, GNSS_ID, IMU_ID, SPEED_ID, CarlaDriver
 from bluevla.clients.http_client import HttpPolicy
 from bluevla.clients.loadtest.frames import synthetic_frames
 from bluevla.clients.ws_client import WebsocketPolicy
+
+from serve_support import BLUEVLA, serve_process
 
 pytestmark = pytest.mark.slow
 

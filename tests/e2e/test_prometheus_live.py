@@ -93,7 +93,8 @@ def prometheus(server, tmp_path_factory):
     web_port = free_port()
     log = tmp / "prometheus.log"
     with open(log, "wb") as sink:
-        proc = subprocess.Popen([binary, f"--config.file={tmp / 'prometheus.yml'}", f"--storage.tsdb.path={tmp / 'data'}",
+        proc = subprocess.Popen([binary, f"--config.file={tmp / 'prometheus.yml'}",
+                                 f"--storage.tsdb.path={tmp / 'data'}",
                                  f"--web.listen-address=127.0.0.1:{web_port}", "--log.level=warn"],
                                 stdout=sink, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{web_port}"

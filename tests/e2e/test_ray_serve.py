@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from bluevla.models.types import Frame
+
 from ray_serve_driver import SPEED, TARGET_POINTS, camera, session_seeds
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]

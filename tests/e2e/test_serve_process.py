@@ -14,9 +14,9 @@ import pytest
 import websockets.sync.client
 
 from bluevla.clients import protocol as P
+
 from serve_support import (
     BLUEVLA,
-    serve_process,
     JSON,
     MSGPACK,
     TARGET_POINTS,
@@ -26,6 +26,7 @@ from serve_support import (
     metric_types,
     msgpack_body,
     scrape,
+    serve_process,
     value,
     ws_bad_messages,
 )

@@ -10,6 +10,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+
 from serve_support import BLUEVLA, serve_process
 
 pytest.importorskip("highway_env")

@@ -7,6 +7,7 @@ from fastapi.testclient import TestClient
 
 from bluevla.service.app import create_app
 from bluevla.service.settings import Settings
+
 from serve_support import LIMIT_BYTES, camera_frame, wait_ready
 
 

@@ -10,6 +10,7 @@ from PIL import Image
 
 from bluevla.clients import protocol as P
 from bluevla.models.types import STAGES
+
 from serve_support import JSON, MSGPACK, json_body, msgpack_body
 
 RESULT_KEYS = {"route", "speed_wps", "text", "gate_prob", "language", "mode", "server_timing", "request_id"}

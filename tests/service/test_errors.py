@@ -8,6 +8,7 @@ import json
 import pytest
 
 from bluevla.clients import protocol as P
+
 from serve_support import (
     LIMIT_BYTES,
     MSGPACK,

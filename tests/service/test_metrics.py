@@ -1,9 +1,10 @@
-"""/metrics after traffic: every DESIGN.md metric with its type, and counters that moved as the traffic says."""
+"""/metrics after traffic: every metric of docs/design.md with its type, and counters that moved as the traffic says."""
 
 from __future__ import annotations
 
 from bluevla.clients import protocol as P
-from serve_support import MSGPACK, msgpack_body, metric_types, scrape, value
+
+from serve_support import MSGPACK, metric_types, msgpack_body, scrape, value
 
 EXPECTED_TYPES = {
     "bluevla_request_duration_seconds": "histogram",

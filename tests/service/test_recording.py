@@ -9,6 +9,7 @@ from bluevla.clients import protocol as P
 from bluevla.models.features import read_features
 from bluevla.service.app import create_app
 from bluevla.service.settings import Settings
+
 from serve_support import MSGPACK, msgpack_body, wait_ready
 
 EGO = {"x": 12.5, "y": -3.0, "yaw": 0.25, "speed": 4.0, "acceleration": -0.5, "steer": 0.1}

@@ -15,6 +15,7 @@ from bluevla.service.app import create_app
 from bluevla.service.metrics import ServiceMetrics
 from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker, Job
+
 from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, value, wait_ready
 
 
@@ -42,7 +43,10 @@ def test_readyz_waits_for_warmup_and_a_full_queue_answers_429_at_once(tiny_polic
         held.infer_may_run.clear()
         metrics = app.state.service.metrics
         results = []
-        post = lambda: results.append(c.post("/v1/act", content=msgpack_body(frame), headers=MSGPACK))  # noqa: E731
+
+        def post() -> None:
+            results.append(c.post("/v1/act", content=msgpack_body(frame), headers=MSGPACK))
+
         running = threading.Thread(target=post)
         running.start()
         _until(lambda: metrics.running._value.get() == 1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from bluevla.clients import protocol as P
+
 from serve_support import msgpack_body
 
 

@@ -88,7 +88,8 @@ class StandIn:
                     stand_in.not_ready_polls -= 1
                     self._send(200 if ready else 503, b"{}", "application/json")
                 elif self.path == "/metrics":
-                    text = "".join(f'bluevla_frames_total{{branch="{b}"}} {n:.1f}\n' for b, n in stand_in.frames.items())
+                    text = "".join(f'bluevla_frames_total{{branch="{b}"}} {n:.1f}\n'
+                                   for b, n in stand_in.frames.items())
                     self._send(200, text.encode(), "text/plain")
                 else:
                     self._send(200, json.dumps(METADATA).encode(), "application/json")

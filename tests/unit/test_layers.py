@@ -26,7 +26,8 @@ def imported_roots(path: Path) -> set[str]:
             roots.update(alias.name.split(".")[0] for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             roots.add(node.module.split(".")[0])
-        elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module":
+        elif isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) in (
+                "import_module",):
             if node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
                 roots.add(node.args[0].value.split(".")[0])
     return roots
@@ -126,7 +127,8 @@ def test_layers_import_only_downwards_and_the_graph_has_no_cycles():
     wrong = {f"{a} → {b}" for a, deps in graph.items() for b in deps if layer(b) not in ALLOWED[layer(a)]}
     assert wrong == set()
     # cycles between modules (a package importing its own submodules lazily is not a cycle worth naming)
-    edges = {a: {b for b in deps if not a.startswith(b + ".") and not b.startswith(a + ".")} for a, deps in graph.items()}
+    edges = {a: {b for b in deps if not a.startswith(b + ".") and not b.startswith(a + ".")}
+             for a, deps in graph.items()}
     state: dict[str, int] = {}
 
     def visit(node: str, stack: list[str]) -> None:

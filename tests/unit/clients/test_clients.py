@@ -20,6 +20,7 @@ from bluevla.clients.policy_client import (
 )
 from bluevla.clients.protocol import error_to_wire
 from bluevla.clients.ws_client import AsyncWebsocketPolicy, WebsocketPolicy
+
 from standin_server import DROP, LATE_S, SLOW, StandIn
 
 

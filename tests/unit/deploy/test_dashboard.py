@@ -34,7 +34,8 @@ def test_every_expression_uses_exported_or_recorded_series() -> None:
         names = promql_metric_names(expr)
         assert names, f"{title}: no metric in {expr!r}"
         unknown = names - known
-        assert not unknown, f"{title}: {sorted(unknown)} neither exported by bluevla.service.metrics nor recorded in rules.yml"
+        assert not unknown, (f"{title}: {sorted(unknown)} neither exported by bluevla.service.metrics "
+                             "nor recorded in rules.yml")
 
 
 def test_dashboard_covers_the_promised_views() -> None:

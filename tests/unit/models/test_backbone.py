@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from bluevla.models.types import Frame
-
 import io
 
 import numpy as np
@@ -11,14 +9,15 @@ import pytest
 import torch
 from PIL import Image
 
+from bluevla.clients.synthetic import synthetic_frames
 from bluevla.models.backbone import build_backbone, load_backbone, load_backbone_dir, save_backbone
 from bluevla.models.config import BackboneConfig, preset
 from bluevla.models.gate import check_gate_fits, load_onnx_gate
-from bluevla.models.toolkit.gate_export import GateMLP, export_gate
 from bluevla.models.policy import Policy
 from bluevla.models.preprocess import choose_grid, preprocess
-from bluevla.models.synthetic import synthetic_frames
 from bluevla.models.tokenizer import SPECIAL_TOKENS, build_tokenizer
+from bluevla.models.toolkit.gate_export import GateMLP, export_gate
+from bluevla.models.types import Frame
 
 
 def test_tokenizer_is_deterministic_and_has_the_prompt_tokens():

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from bluevla.models.types import Frame
-
 import numpy as np
 import pytest
 
+from bluevla.clients.synthetic import synthetic_frames
 from bluevla.models import default_gate as dg
-from bluevla.models.synthetic import synthetic_frames
+from bluevla.models.types import Frame
 
 
 def test_default_gate_is_reported_untrained_and_calibrated(tiny_policy):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from bluevla.clients.synthetic import synthetic_frames
 from bluevla.models.decoders import generate_cached, generate_reference
 from bluevla.models.prefill import forward, fused_prefill, queries_after, reference_prefill
 from bluevla.models.prompt import prompt_embeddings, prompt_text
-from bluevla.models.synthetic import synthetic_frames
 from bluevla.models.types import Cancelled, Frame
 
 
@@ -127,7 +127,8 @@ def test_reference_strategy_decides_the_same(tiny_policy, frame):
 
 def test_streaming_pieces_and_cancellation(tiny_policy, frame):
     pieces, gates = [], []
-    d = tiny_policy.infer(as_frame(frame, "language"), on_token=pieces.append, on_gate=lambda p, lang: gates.append((p, lang)))
+    d = tiny_policy.infer(as_frame(frame, "language"), on_token=pieces.append,
+                          on_gate=lambda p, lang: gates.append((p, lang)))
     assert "".join(pieces) == d.text
     assert gates == [(d.gate_prob, True)]
     assert d.ttft_ms is not None and len(d.inter_token_ms) == d.generated_tokens - 1

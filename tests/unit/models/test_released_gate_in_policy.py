@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from bluevla.models.types import Frame
-
 import numpy as np
 import torch
 
+from bluevla.clients.synthetic import synthetic_frames
 from bluevla.models import load_policy
-from bluevla.models.toolkit.gate_import import build_gate_module, import_blue, load_blue_checkpoint
 from bluevla.models.policy import Policy
-from bluevla.models.synthetic import synthetic_frames
+from bluevla.models.toolkit.gate_import import build_gate_module, import_blue, load_blue_checkpoint
+from bluevla.models.types import Frame
 
 
 def test_released_gate_serves_tiny(shared_data, tmp_path, tiny_policy):
@@ -33,4 +32,5 @@ def test_released_gate_serves_tiny(shared_data, tmp_path, tiny_policy):
     # same backbone, same hidden state as the default policy: only the gate differs
     base = tiny_policy.infer(Frame(frame.image, frame.speed, frame.target_points, mode="direct"))
     np.testing.assert_array_equal(base.hidden, d.hidden)
-    assert Policy(tiny_policy.model, policy.gate).infer(Frame(frame.image, frame.speed, frame.target_points)).gate_prob == d.gate_prob
+    same = Policy(tiny_policy.model, policy.gate).infer(Frame(frame.image, frame.speed, frame.target_points))
+    assert same.gate_prob == d.gate_prob

@@ -9,12 +9,13 @@ import json
 import numpy as np
 import pytest
 
-from bluevla.clients.loadtest.runner import LoadtestConfig, run_loadtest
 from bluevla.clients.loadtest.frames import LoadFrame, frames_from_dir, synthetic_frames
 from bluevla.clients.loadtest.report import format_table
+from bluevla.clients.loadtest.runner import LoadtestConfig, run_loadtest
 from bluevla.clients.loadtest.stats import poisson_arrivals
 from bluevla.clients.protocol import encode_png
 from bluevla.service.cli import main
+
 from standin_server import LANGUAGE_SPEED, SLOW, StandIn
 
 

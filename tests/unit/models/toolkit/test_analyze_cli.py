@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from outcome_builders import seed_outcomes, write_manifest
-
 from bluevla.service.cli import main
+
+from outcome_builders import seed_outcomes, write_manifest
 
 FILE_KEYS = {"path", "n_routes", "missing_routes", "driving_score", "success_rate", "route_completion",
              "infraction_score", "abilities"}

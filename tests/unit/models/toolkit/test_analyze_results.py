@@ -6,9 +6,10 @@ import json
 import math
 
 import pytest
-from outcome_builders import record, write_results
 
 from bluevla.models.toolkit.analyze_results import ABILITY_NAMES, analyze_results, load_abilities
+
+from outcome_builders import record, write_results
 
 MIN_SPEED_ONLY = {"min_speed_infractions": ["Average speed is 55.83% of the surrounding traffic's one"]}
 

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from bluevla.models.features import FeatureRecorder
-from bluevla.models.toolkit.gate_train import TrainConfig, TrainingData, load_features_with_labels, split_routes, train_gate
+from bluevla.models.toolkit.gate_train import (
+    TrainConfig,
+    TrainingData,
+    load_features_with_labels,
+    split_routes,
+    train_gate,
+)
 from bluevla.service.cli import main
 
 D = 896
@@ -117,7 +123,8 @@ def test_train_cli_writes_checked_gate_and_report(tmp_path):
 
 
 def test_train_cli_from_outcome_manifest(tmp_path):
-    """Recorded features + closed-loop outcomes → labels (bluevla.models.toolkit.labels) → gate: the labelled routes separate."""
+    """Recorded features + closed-loop outcomes → labels (bluevla.models.toolkit.labels) → gate: the labelled
+    routes separate."""
     from outcome_builders import record, write_manifest, write_results
 
     rng = np.random.default_rng(0)

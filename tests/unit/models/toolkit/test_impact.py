@@ -5,7 +5,6 @@ from __future__ import annotations
 from fractions import Fraction
 
 import pytest
-from outcome_builders import seed_outcomes, write_manifest
 
 from bluevla.models.toolkit.impact import (
     analyze_impact,
@@ -14,6 +13,8 @@ from bluevla.models.toolkit.impact import (
     success_rate_delta,
     threshold_category,
 )
+
+from outcome_builders import seed_outcomes, write_manifest
 
 
 def test_binomial_tail_by_hand():

@@ -6,12 +6,21 @@ import math
 
 import numpy as np
 import pytest
-from outcome_builders import record, write_manifest, write_results
 
 from bluevla.models.features import FeatureRecorder, FeatureTable
 from bluevla.models.toolkit.label_regions import Track, find_critical_regions
-from bluevla.models.toolkit.labels import LabelConfig, RunData, build_dataset, build_labeled, clean_redundant, label_runs, route_labels
+from bluevla.models.toolkit.labels import (
+    LabelConfig,
+    RunData,
+    build_dataset,
+    build_labeled,
+    clean_redundant,
+    label_runs,
+    route_labels,
+)
 from bluevla.models.toolkit.outcomes import RouteOutcome
+
+from outcome_builders import record, write_manifest, write_results
 
 NO_LOCATION = {"scenario_timeouts": ["Agent timed out a scenario"]}  # a failure that locates nothing
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-from outcome_builders import record, write_manifest, write_results
 
 from bluevla.models.toolkit.outcomes import (
     load_manifest,
@@ -14,6 +13,8 @@ from bluevla.models.toolkit.outcomes import (
     parse_location,
     route_key,
 )
+
+from outcome_builders import record, write_manifest, write_results
 
 
 @pytest.mark.parametrize(
