@@ -1,5 +1,9 @@
 """One closed-loop episode on highway-env: render → target points → service → PID controller → continuous action.
 
+The model decides at POLICY_HZ (5 Hz); the controller runs at SIMULATION_HZ (every 15 Hz physics tick) on the
+latest prediction moved into the ego's current pose, as SimLingo's agent controls every tick. SimLingo's lateral
+gains are tuned for 20 Hz control: run once per 5 Hz decision they are unstable above about 11.5 m/s.
+
 Control mapping (SimLingo's controller speaks CARLA's `VehicleControl`):
 - steering: highway-env's world has y pointing down on the frame, so its positive steering angle turns the
   vehicle to its right, the same sign as CARLA's `steer`; `steer` in [-1, 1] maps onto highway-env's ±45° range.
@@ -19,9 +23,9 @@ import numpy as np
 
 from bluevla.clients.controller import Control, PIDController
 from bluevla.clients.sim.results import STATUS_AGENT_CRASHED, STATUS_COMPLETED, RouteResult
-from bluevla.clients.sim.route import target_points
+from bluevla.clients.sim.route import target_points, to_ego_frame
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
-from bluevla.clients.sim.scenarios import POLICY_HZ, Scenario
+from bluevla.clients.sim.scenarios import POLICY_HZ, SIMULATION_HZ, RoutePlan, Scenario
 
 ACCEL_RANGE = 5.0  # m/s²: highway-env ContinuousAction maps [-1, 1] onto [-5, 5]
 THROTTLE_ACCEL = 3.0  # m/s² at full throttle
@@ -116,34 +120,61 @@ def ego_to_world(points: np.ndarray, xy: np.ndarray, heading: float) -> np.ndarr
     return np.stack([xy[0] + p[:, 0] * c + p[:, 1] * s, xy[1] + p[:, 0] * s - p[:, 1] * c], axis=1)
 
 
+def controller_inputs(route_world: np.ndarray, speed_world: np.ndarray, xy: np.ndarray, heading: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """A prediction held in world coordinates (k, 2) → the current ego frame, for the controller of this tick.
+
+    The route keeps its points from the first one ahead of the ego on: the ego has driven past the earlier ones
+    since the decision, and the controller's polyline starts at the ego. The speed waypoints only set the desired
+    speed (a distance between two of them), which the move leaves unchanged.
+    """
+    route = to_ego_frame(route_world, xy, heading)  # (20, 2)
+    ahead = np.flatnonzero(route[:, 0] > 0.0)
+    if len(ahead):
+        route = route[ahead[0]:]
+    return route, to_ego_frame(speed_world, xy, heading)
+
+
 def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: str, route_id: str,
                 infer: Callable[[dict], dict], camera_hw: tuple[int, int], max_steps: int | None = None,
                 record: bool = False, rules: Rules | None = None, video: bool = False,
-                on_step: Callable[[StepLog], None] | None = None) -> EpisodeOutput:
-    """Drive one route. `infer(observation dict) -> reply dict` is the service call (a policy client's infer)."""
+                on_step: Callable[[StepLog], None] | None = None,
+                on_start: Callable[[Any, RoutePlan], None] | None = None, render: bool = True,
+                control_ticks: int = 1) -> EpisodeOutput:
+    """Drive one route. `infer(observation dict) -> reply dict` is the service call (a policy client's infer), asked
+    every decision (POLICY_HZ); the controller acts every `control_ticks` physics ticks (SIMULATION_HZ; 1, as
+    SimLingo's agent controls every tick; POLICY ticks reproduce a controller run once per decision).
+
+    `on_start(unwrapped env, plan)` runs after the reset, for a privileged agent that reads the true state;
+    `render=False` sends no image (`image` is None), for agents that need none: rendering is most of a step's cost.
+    """
     from bluevla.clients.sim.scenarios import reset_seed
 
     started = time.perf_counter()
     env.reset(seed=reset_seed(seed, episode))
     u = env.unwrapped
     plan = scenario.plan(u, episode)
+    if on_start is not None:
+        on_start(u, plan)
     route = plan.route
     monitor = RouteMonitor(route, time_limit_s(route.length, plan.reference_speed), rules or Rules())
     monitor.start(u.vehicle.position)
     controller = PIDController()
-    dt = 1.0 / POLICY_HZ
+    ticks_per_decision = SIMULATION_HZ // POLICY_HZ  # env_config makes one env.step one tick
+    tick_dt = 1.0 / SIMULATION_HZ
     out = EpisodeOutput(result=None)  # type: ignore[arg-type]
-    accel, steer, frame = 0.0, 0.0, 0
+    accel, steer, frame, tick = 0.0, 0.0, 0, 0
     while monitor.status is None:
+        # -- decision: ask the model on this tick's frame, hold its prediction in world coordinates
         if max_steps is not None and frame >= max_steps:
             monitor.timeout("max_steps")
             break
         ego = u.vehicle
         xy, heading, speed = ego.position.copy(), float(ego.heading), max(float(ego.speed), 0.0)
-        image = fit_frame(env.render(), camera_hw)
+        image = fit_frame(env.render(), camera_hw) if (render or video) else None
         tps = target_points(route, monitor.progress.station, xy, heading)
-        obs = {"image": image, "speed": speed, "target_points": tps, "mode": mode, "route_id": route_id,
-               "frame": frame, "seed": seed, "record": True if record else None,
+        obs = {"image": image if render else None, "speed": speed, "target_points": tps, "mode": mode,
+               "route_id": route_id, "frame": frame, "seed": seed, "record": True if record else None,
                "ego": {"x": float(xy[0]), "y": float(xy[1]), "yaw": heading, "speed": speed,
                        "acceleration": accel, "steer": steer}}
         t0 = time.perf_counter()
@@ -154,17 +185,30 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
             monitor.status, monitor.end_reason = STATUS_AGENT_CRASHED, "agent_error"
             break
         client_ms = 1000.0 * (time.perf_counter() - t0)
-        control = controller.control(reply["route"], reply["speed_wps"], speed)
-        env.step(control_to_action(control, speed, dt))
-        accel = (max(float(u.vehicle.speed), 0.0) - speed) / dt
-        steer = float(control.steer)
-        sample = EgoSample(time=(frame + 1) * dt, step=frame, xy=u.vehicle.position.copy(),
-                           speed=max(float(u.vehicle.speed), 0.0), crashed=bool(u.vehicle.crashed),
-                           on_road=bool(u.vehicle.on_road), edge=tuple(u.vehicle.lane_index[:2]),
-                           collided_with=collision_party(u) if u.vehicle.crashed else None)
-        monitor.update(sample)
-        log = StepLog(frame, sample.time, float(xy[0]), float(xy[1]), heading, speed, accel, steer,
-                      float(control.throttle), bool(control.brake), tps.round(3).tolist(),
+        route_world = ego_to_world(np.asarray(reply["route"], dtype=np.float64), xy, heading)  # (20, 2)
+        speed_world = ego_to_world(np.asarray(reply["speed_wps"], dtype=np.float64), xy, heading)  # (10, 2)
+        # -- control: every tick until the next decision, the prediction moved into the ego's current pose; the
+        # outcome rules see every tick, so a crash or the goal is caught when it happens
+        first: Control | None = None
+        for k in range(ticks_per_decision):
+            v_now = max(float(u.vehicle.speed), 0.0)
+            if k % control_ticks == 0:
+                path, speed_wps = controller_inputs(route_world, speed_world, u.vehicle.position, u.vehicle.heading)
+                control = controller.control(path, speed_wps, v_now)
+                action = control_to_action(control, v_now, control_ticks * tick_dt)
+                first = first or control
+            env.step(action)
+            tick += 1
+            sample = EgoSample(time=tick * tick_dt, step=frame, xy=u.vehicle.position.copy(),
+                               speed=max(float(u.vehicle.speed), 0.0), crashed=bool(u.vehicle.crashed),
+                               on_road=bool(u.vehicle.on_road), edge=tuple(u.vehicle.lane_index[:2]),
+                               collided_with=collision_party(u) if u.vehicle.crashed else None)
+            if monitor.update(sample) is not None:
+                break
+        accel = (max(float(u.vehicle.speed), 0.0) - speed) / (tick * tick_dt - frame * ticks_per_decision * tick_dt)
+        steer = float(first.steer)
+        log = StepLog(frame, tick * tick_dt, float(xy[0]), float(xy[1]), heading, speed, accel, steer,
+                      float(first.throttle), bool(first.brake), tps.round(3).tolist(),
                       float(reply["gate_prob"]), bool(reply["language"]), str(reply.get("text") or ""), client_ms,
                       float(reply.get("server_timing", {}).get("total_ms", float("nan"))),
                       float(reply.get("server_timing", {}).get("request_ms", float("nan"))),
@@ -175,8 +219,8 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         if on_step is not None:
             on_step(log)
         frame += 1
-    game_s = frame * dt
-    extra = {"steps": frame, "end_reason": monitor.end_reason, "mode": mode, "seed": seed,
+    game_s = tick * tick_dt
+    extra = {"steps": frame, "ticks": tick, "end_reason": monitor.end_reason, "mode": mode, "seed": seed,
              "language_frames": sum(s.language for s in out.steps)}
     if out.error:
         extra["agent_error"] = out.error

@@ -136,6 +136,17 @@ def route_from_pieces(pieces: Sequence[LanePiece], spacing: float = SAMPLE_SPACI
     return Route(points=even, stations=stations, edges=frozenset(p.edge for p in pieces))
 
 
+def truncated(route: Route, length: float) -> Route:
+    """The first `length` metres of `route`, its new end interpolated: a route exactly as long as planned (lane
+    pieces give their own lane's length, which differs between the lanes of a curve and shrinks at lane changes)."""
+    if not 0.0 < length <= route.length:
+        raise ValueError(f"route: cannot cut a {route.length:.1f} m route to {length:.1f} m")
+    keep = route.stations < length - 1e-6  # (n,)
+    stations = np.append(route.stations[keep], length)
+    return Route(points=np.concatenate([route.points[keep], route.point_at(length)[None]]), stations=stations,
+                 edges=route.edges)
+
+
 @dataclass
 class RouteProgress:
     """Progress of one vehicle along a route: the furthest station reached (as the leaderboard's route completion

@@ -5,12 +5,19 @@
 | ego `crashed` (highway-env then ends the episode) | `collisions_vehicle` (or `collisions_layout` when the other party is a static object), message with the location; status `Failed - Collision` (CARLA would keep driving; highway-env cannot) |
 | off the road, or on a lane of a road the route does not use (more than 1 m from the route's centre line) | the route progress made meanwhile, as a percentage of the route completed, in `outside_route_lanes` (penalty 1 − percent/100), as the leaderboard's `OutsideRouteLanesTest` counts it |
 | more than `route_deviation_m` (30 m, the leaderboard's `InRouteTest`) from the route | `route_dev`, status `Failed - Agent deviated from the route` |
-| slower than 0.1 m/s for `blocked_s` (10 s; CARLA's 180 s outlasts these short routes) | `vehicle_blocked`, status `Failed - Agent got blocked` |
+| slower than 0.1 m/s (the leaderboard's `ActorBlockedTest` speed) for `blocked_s` (20 s; see below) | `vehicle_blocked`, status `Failed - Agent got blocked` |
 | the route's time limit, or `--max-steps`, reached first | `route_timeout` ("Route timeout."), status `Failed - Agent timed out` |
 | within `goal_tolerance_m` of the route's end | status `Completed` |
 | the service call fails | status `Failed - Agent crashed` (the agent raised) |
 
 Route completion is the furthest point of the route reached, in percent (`score_route`).
+
+The blocked rule, in the leaderboard's spirit: it ends a route whose agent has stopped for good, never a wait that
+traffic asks for. The leaderboard's 180 s outlasts every route here (their time limits are 25–70 s), so it would
+never fire; 10 s ended normal waits at the intersection (a gap in crossing traffic can take that long). 20 s is
+longer than any wait the privileged expert needed over the measured seeds, and shorter than the time limits of the
+longer routes (racetrack, roundabout), where it still ends a stuck agent early. Like the leaderboard's, it counts
+standing still, not the reason: an agent behind a wreck is blocked too (envs.py tows wrecks after 2 s).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from bluevla.clients.sim.route import Route, RouteProgress
 class Rules:
     route_deviation_m: float = 30.0  # leaderboard InRouteTest offroad_max
     blocked_speed: float = 0.1  # m/s
-    blocked_s: float = 10.0  # seconds below blocked_speed before the route is given up
+    blocked_s: float = 20.0  # simulated seconds below blocked_speed before the route is given up
     goal_tolerance_m: float = 2.0  # the route counts as driven when its end is this close
     centre_m: float = 1.0  # closer than this to the route line is in a route lane
     on_route_m: float = 2.5  # on the road and closer than this to the route line is in a route lane

@@ -3,9 +3,8 @@
 An episode index picks a route (a lane sequence, a destination, a start lane); the run seed picks the traffic.
 So `(scenario, episode)` names the same route in every mode and seed: `RouteScenario_<scenario>_<episode>`.
 
-With highway-env's `ContinuousAction`, `merge-v0` and `roundabout-v0` raise in their reward code
-(`action in [0, 2]` on an array, already inside `reset`). Their rewards mean nothing to us (the leaderboard scores
-the run), so those two are built from subclasses whose lane-change reward term sees no action.
+The environments are highway-env's, built by envs.py: one env step per physics tick, intersection spawning on the
+simulated clock, traffic wrecks towed, and merge/roundabout made to accept continuous actions.
 Left out: `two-way-v0` and `u-turn-v0` (their scene code needs the discrete-action vehicle's `target_speeds`),
 `lane-keeping-v0` (no `render_mode`), `parking-v0` (a goal-conditioned parking lot without lanes to route on).
 
@@ -20,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from bluevla.clients.sim.route import LanePiece, Route, route_from_pieces
+from bluevla.clients.sim.route import LanePiece, Route, route_from_pieces, truncated
 
 POLICY_HZ = 5  # decisions per simulated second (SimLingo runs 20 Hz; each decision here costs a model call)
 SIMULATION_HZ = 15  # highway-env's default physics rate
@@ -41,7 +40,7 @@ class Scenario:
     config: dict[str, Any] = field(default_factory=dict)  # env config on top of the env's defaults
     episode_config: Callable[[int], dict[str, Any]] = lambda episode: {}
     plan: Callable[[Any, int], RoutePlan] | None = None  # (unwrapped env after reset, episode) → route
-    patch_rewards: bool = False  # merge/roundabout: see the module docstring
+    patch_rewards: bool = False  # merge/roundabout: see envs.py
 
 
 # ---------------------------------------------------------------- lane sequences
@@ -171,13 +170,12 @@ def _plan_merge(env: Any, episode: int) -> RoutePlan:
 def _plan_racetrack(env: Any, episode: int) -> RoutePlan:
     edge, lane_id, s = _ego_start(env)
     network = env.road.network
-    edges, length = [edge], _lanes(network, edge)[0].length - s
-    while length < RACETRACK_ROUTE_M:  # a loop: follow the only successor until the route is long enough
-        nxt = next(iter(network.graph[edges[-1][1]]))
-        edges.append((edges[-1][1], nxt))
-        length += _lanes(network, edges[-1])[0].length
-    end = _lanes(network, edges[-1])[0].length - (length - RACETRACK_ROUTE_M)
-    return RoutePlan(route_from_pieces(pieces_along(network, edges, lane_id, s, end)), "RacetrackLap", 10.0)
+    edges = [edge]
+    while True:  # a loop: follow the only successor until the sampled route is long enough, then cut it exactly
+        route = route_from_pieces(pieces_along(network, edges, lane_id, s))
+        if route.length >= RACETRACK_ROUTE_M:
+            return RoutePlan(truncated(route, RACETRACK_ROUTE_M), "RacetrackLap", 10.0)
+        edges.append((edges[-1][1], next(iter(network.graph[edges[-1][1]]))))
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -225,7 +223,10 @@ def env_config(scenario: Scenario, episode: int, camera_hw: tuple[int, int], dur
         "screen_height": int(camera_hw[0]),
         "screen_width": int(camera_hw[1]),
         "simulation_frequency": SIMULATION_HZ,
-        "policy_frequency": POLICY_HZ,
+        # One env.step per physics tick, so the controller acts every tick on the latest prediction (episode.py):
+        # highway-env would otherwise hold one action for simulation/policy ticks. The model is still asked at
+        # POLICY_HZ, and frames are rendered only then (with one tick per step highway-env renders nothing itself).
+        "policy_frequency": SIMULATION_HZ,
         "duration": float(duration_s),
         "real_time_rendering": False,
     }
@@ -235,38 +236,8 @@ def env_config(scenario: Scenario, episode: int, camera_hw: tuple[int, int], dur
 
 
 def make_env(scenario: Scenario, config: dict[str, Any]) -> Any:
-    """A highway-env environment rendering RGB arrays. Raises RuntimeError if the `sim` extra is missing."""
-    _private_runtime_dir()
-    try:
-        import gymnasium as gym
-        import highway_env  # noqa: F401  (registers the environments)
-    except ImportError as exc:
-        raise RuntimeError(
-            "bluevla sim needs highway-env and gymnasium: pip install 'bluevla[sim]'") from exc
-    if not scenario.patch_rewards:
-        return gym.make(scenario.env_id, render_mode="rgb_array", config=config)
-    base = _env_class(scenario.env_id)
-    patched = type(f"Continuous{base.__name__}", (base,), {"_rewards": _rewards_without_action})
-    return patched(config=config, render_mode="rgb_array")
+    """A highway-env environment rendering RGB arrays, one step per physics tick (envs.py). Raises RuntimeError if
+    the `sim` extra is missing."""
+    from bluevla.clients.sim.envs import make_env as make
 
-
-def _private_runtime_dir() -> None:
-    """SDL (pygame) complains on stderr when XDG_RUNTIME_DIR is unset; give it a private temporary one."""
-    import os
-    import tempfile
-
-    if not os.environ.get("XDG_RUNTIME_DIR"):
-        os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="bluevla-sdl-")  # mode 0700
-
-
-def _env_class(env_id: str) -> type:
-    import gymnasium as gym
-
-    entry = gym.spec(env_id).entry_point
-    module, _, name = entry.partition(":")
-    return getattr(__import__(module, fromlist=[name]), name)
-
-
-def _rewards_without_action(self: Any, action: Any) -> dict[str, float]:
-    # The parent's lane-change term is `action in [0, 2]` (discrete actions); a continuous action has none.
-    return super(type(self), self)._rewards(None)
+    return make(scenario.env_id, config, patch_rewards=scenario.patch_rewards)

@@ -96,7 +96,9 @@ def test_a_target_point_follower_completes_the_left_turn():
     assert record["scenario_name"] == "NonSignalizedJunctionLeftTurn_0"
     assert abs(abs(heading) - np.pi) < 0.3  # came in heading up the frame (-90°), leaves towards -x: a left turn
     assert len(out.steps) == record["meta"]["steps"] and out.steps[0].frame == 0
-    assert record["meta"]["duration_game"] == pytest.approx(len(out.steps) / 5)
+    # 3 physics ticks per decision; the goal is caught on the tick it is reached, mid-decision
+    assert record["meta"]["duration_game"] == pytest.approx(record["meta"]["ticks"] / 15, abs=1e-3)
+    assert (len(out.steps) - 1) / 5 < record["meta"]["duration_game"] <= len(out.steps) / 5
 
 
 def test_a_failing_service_ends_the_route_as_agent_crashed():
@@ -123,3 +125,42 @@ def test_cli_names_the_bad_flag_and_the_missing_service(tmp_path, capsys):
     assert main(["sim", "--url", "http://127.0.0.1:1", "--out", str(tmp_path), "--ready-timeout", "0.3"]) == 1
     assert "not ready" in capsys.readouterr().err
     assert not (tmp_path / "results.json").exists()
+
+
+def _weave_m(control_ticks, speed=25.0, disturbance_rad=0.005, decisions=50):
+    """Largest lateral offset (m) from the lane centre on an empty straight road after a small heading disturbance,
+    following the lane (a straight line through the target points) at `speed`."""
+    scenario, env = _env("highway", **{"vehicles_count": 0})
+    offsets = []
+
+    def disturb(u, plan):
+        u.vehicle.speed = speed
+        u.vehicle.heading += disturbance_rad
+
+    def lateral(log):
+        ego = env.unwrapped.vehicle
+        offsets.append(abs(ego.lane.local_coordinates(ego.position)[1]))
+
+    try:
+        run_episode(env, scenario, 0, seed=0, mode="direct", route_id="r", infer=_target_follower(speed),
+                    camera_hw=CAMERA, max_steps=decisions, render=False, on_start=disturb, on_step=lateral,
+                    control_ticks=control_ticks)
+    finally:
+        env.close()
+    assert len(offsets) == decisions
+    return max(offsets)
+
+
+def test_control_every_tick_keeps_the_lane_at_25_m_s_where_control_per_decision_weaves():
+    assert _weave_m(control_ticks=1) < 0.05  # the disturbance is corrected, no oscillation
+    assert _weave_m(control_ticks=3) > 1.0  # the old loop (PID once per 5 Hz decision): metres of weave
+
+
+def test_racetrack_routes_are_exactly_300_m():
+    for episode in range(3):
+        scenario, env = _env("racetrack", episode)
+        try:
+            env.reset(seed=episode)
+            assert scenario.plan(env.unwrapped, episode).route.length == pytest.approx(300.0, abs=1e-6)
+        finally:
+            env.close()

@@ -95,3 +95,15 @@ def test_progress_is_furthest_reached_and_does_not_jump_across_a_loop():
     progress.update(np.array([4.0, 0.0]))
     assert progress.best_station == pytest.approx(9.0, abs=0.1)  # completion keeps the furthest point
     assert 0 < progress.completion < 100
+
+
+def test_truncated_cuts_a_route_to_the_exact_length():
+    from bluevla.clients.sim.route import Route, truncated
+
+    points = np.stack([np.arange(0.0, 11.0), np.zeros(11)], axis=1)
+    route = Route(points=points, stations=np.arange(0.0, 11.0), edges=frozenset({("a", "b")}))
+    cut = truncated(route, 7.5)
+    assert cut.length == 7.5 and cut.points[-1].tolist() == [7.5, 0.0] and len(cut.points) == 9
+    assert cut.edges == route.edges
+    with pytest.raises(ValueError, match="cannot cut"):
+        truncated(route, 12.0)
