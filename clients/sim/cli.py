@@ -34,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", dest="timeout_s", type=float, default=120.0, help="seconds per reply [120]")
     p.add_argument("--ready-timeout", dest="ready_timeout_s", type=float, default=300.0,
                    help="seconds to wait for the service's /readyz [300]")
+    p.add_argument("--policy", default="service", choices=("service", "expert", "lane-keeper"),
+                   help="who drives: the service, or without a server the privileged expert or the constant-speed "
+                        "lane keeper baseline (clients/sim/expert.py); same output files [service]")
+    p.add_argument("--lane-keeper-speed", dest="lane_keeper_speed", type=float, metavar="M_S",
+                   help="the lane keeper's constant speed [each scenario's reference speed]")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.set_defaults(func=sim)
 
@@ -48,7 +53,7 @@ def sim(args: argparse.Namespace) -> int:
         url=args.url, scenario=args.scenario, out=args.out, episodes=args.episodes, seed=args.seed, mode=args.mode,
         max_steps=args.max_steps, record=args.record, video=args.video, protocol=args.protocol,
         first_episode=args.first_episode, manifest=args.manifest, timeout_s=args.timeout_s,
-        ready_timeout_s=args.ready_timeout_s)
+        ready_timeout_s=args.ready_timeout_s, policy=args.policy, lane_keeper_speed=args.lane_keeper_speed)
     try:
         summary = run(settings, progress=args.progress)
     except RuntimeError as exc:  # the sim extra is missing

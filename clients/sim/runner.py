@@ -22,6 +22,8 @@ from bluevla.clients.sim.results import manifest_entry, results_document, update
 
 MODES = ("gate", "language", "direct")
 PROTOCOLS = ("http", "ws")
+POLICIES = ("service", "expert", "lane-keeper")  # who decides: the service, or a local privileged driver (expert.py)
+CAMERA_HW = (512, 1024)  # SimLingo's front camera (H, W), for runs without a service to ask
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,8 @@ class SimSettings:
     manifest: Path | None = None  # a shared manifest to add this run to
     timeout_s: float = 120.0  # per reply
     ready_timeout_s: float = 300.0  # waiting for /readyz
+    policy: str = "service"  # service | expert | lane-keeper (local: no server, no frames unless --video)
+    lane_keeper_speed: float | None = None  # m/s; None: each scenario's reference speed
 
 
 def check_settings(s: SimSettings) -> None:
@@ -49,6 +53,11 @@ def check_settings(s: SimSettings) -> None:
     get_scenario(s.scenario)
     if s.mode not in MODES:
         raise ValueError(f"--mode: expected one of {'|'.join(MODES)}, got {s.mode!r}")
+    if s.policy not in POLICIES:
+        raise ValueError(f"--policy: expected one of {'|'.join(POLICIES)}, got {s.policy!r}")
+    if s.policy != "service" and s.record:
+        raise ValueError("--record: records the service's gate features; there is no service with --policy "
+                         f"{s.policy}")
     if s.protocol not in PROTOCOLS:
         raise ValueError(f"--protocol: expected http or ws, got {s.protocol!r}")
     if s.episodes < 1:
@@ -72,7 +81,25 @@ def service_info(url: str, timeout_s: float) -> dict[str, Any]:
         return client.get(INFO_PATH).json()
 
 
+class LocalPolicy:
+    """A privileged driver (expert.py) behind the policy clients' infer/reset/close, plus its `begin` hook."""
+
+    def __init__(self, s: SimSettings) -> None:
+        from bluevla.clients.sim.expert import Expert, LaneKeeper
+
+        self.driver = Expert() if s.policy == "expert" else LaneKeeper(s.lane_keeper_speed)
+        self.infer, self.begin = self.driver.infer, self.driver.begin
+
+    def reset(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def open_policy(s: SimSettings) -> Any:
+    if s.policy != "service":
+        return LocalPolicy(s)
     if s.protocol == "ws":
         from bluevla.clients.ws_client import WebsocketPolicy
 
@@ -100,8 +127,9 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
 
     check_settings(s)
     scenario = get_scenario(s.scenario)
-    info = service_info(s.url, s.ready_timeout_s)
-    image_size = info.get("image_size") or [512, 1024]
+    local = s.policy != "service"
+    info = {"backbone": s.policy} if local else service_info(s.url, s.ready_timeout_s)
+    image_size = info.get("image_size") or list(CAMERA_HW)
     camera_hw = (int(image_size[0]), int(image_size[1]))
     record_dir = (info.get("service") or {}).get("record_dir")
     if s.record and not record_dir:
@@ -111,7 +139,8 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     records, steps_all, summaries = [], [], []
     policy = open_policy(s)
-    bar = tqdm(total=s.episodes, unit="route", desc=f"sim {s.scenario} {s.mode}", disable=not progress)
+    label = s.mode if not local else s.policy
+    bar = tqdm(total=s.episodes, unit="route", desc=f"sim {s.scenario} {label}", disable=not progress)
     try:
         with (out / "steps.jsonl").open("w") as steps_file:
             for k in range(s.episodes):
@@ -127,7 +156,8 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
                     result = run_episode(env, scenario, episode, seed=s.seed, mode=s.mode, route_id=rid,
                                          infer=policy.infer, camera_hw=camera_hw, max_steps=s.max_steps,
                                          record=s.record, video=s.video is not None and k == 0,
-                                         on_step=on_step if progress else None)
+                                         on_step=on_step if progress else None,
+                                         on_start=policy.begin if local else None, render=not local)
                 finally:
                     env.close()
                 policy.reset()
@@ -157,7 +187,7 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
                                                          Path(s.manifest).parent))
     language = sum(st.language for st in steps_all)
     summary = {
-        "scenario": s.scenario, "mode": s.mode, "seed": s.seed, "episodes": s.episodes, "url": s.url,
+        "scenario": s.scenario, "policy": s.policy, "mode": s.mode, "seed": s.seed, "episodes": s.episodes, "url": s.url,
         "protocol": s.protocol, "backbone": info.get("backbone"), "gate_kind": info.get("gate_kind"),
         "threshold": info.get("threshold"), "frames": len(steps_all), "language_frames": language,
         "activation_ratio": language / len(steps_all) if steps_all else 0.0,
@@ -180,7 +210,7 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"{r['frames']:>6d}")
     lat = summary["client_latency_ms"]
     lines.append(
-        f"mode {summary['mode']}: driving score {summary['driving_score']:.1f}, success rate "
+        f"{summary['mode'] if summary.get('policy', 'service') == 'service' else summary['policy']}: driving score {summary['driving_score']:.1f}, success rate "
         f"{100 * summary['success_rate']:.0f}%, {summary['frames']} frames, language on "
         f"{100 * summary['activation_ratio']:.0f}%, latency mean {lat['mean']:.0f} ms (p50 {lat['p50']:.0f}, "
         f"p90 {lat['p90']:.0f})")
