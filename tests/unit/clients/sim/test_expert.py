@@ -1,0 +1,112 @@
+"""The privileged drivers (clients/sim/expert.py): the service's reply shape, the corridor leader, crossing traffic,
+and the lane keeper's blindness; and `bluevla sim --policy` writing the service run's files without a server."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+
+from bluevla.clients.controller import desired_speed  # noqa: E402
+from bluevla.clients.sim.expert import Expert, LaneKeeper  # noqa: E402
+from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env  # noqa: E402
+
+CAMERA = (64, 128)
+
+
+def _started(driver, name, episode=0, **overrides):
+    scenario = SCENARIOS[name]
+    config = env_config(scenario, episode, CAMERA, duration_s=1e6)
+    config.update(overrides)
+    env = make_env(scenario, config)
+    env.reset(seed=episode)
+    u = env.unwrapped
+    driver.begin(u, scenario.plan(u, episode))
+    return env, u
+
+
+def _place_ahead(u, gap_m, speed):
+    """Put one traffic vehicle `gap_m` bumper to bumper ahead of the ego in its lane, at `speed` m/s."""
+    other = next(v for v in u.road.vehicles if v is not u.vehicle)
+    u.road.vehicles = [u.vehicle, other]
+    s, _ = u.vehicle.lane.local_coordinates(u.vehicle.position)
+    other.position = u.vehicle.lane.position(s + gap_m + 5.0, 0.0)
+    other.heading, other.speed = u.vehicle.lane.heading_at(s + gap_m + 5.0), speed
+    other.lane_index, other.lane = u.vehicle.lane_index, u.vehicle.lane
+    other.target_speed = speed
+    return other
+
+
+def test_expert_replies_in_the_service_shape_along_the_lane_at_cruise_speed():
+    expert = Expert()
+    env, u = _started(expert, "highway", vehicles_count=0)
+    try:
+        u.vehicle.speed = 25.0
+        reply = expert.infer({"mode": "direct"})
+    finally:
+        env.close()
+    assert reply["route"].shape == (20, 2) and reply["speed_wps"].shape == (10, 2)
+    assert set(reply) >= {"route", "speed_wps", "text", "gate_prob", "language", "mode"}
+    assert reply["language"] is False and reply["mode"] == "direct"
+    assert np.diff(reply["route"][:, 0]) == pytest.approx(np.ones(19), abs=0.05)  # ~1 m apart, straight ahead
+    assert np.abs(reply["route"][:, 1]).max() < 0.1
+    assert desired_speed(reply["speed_wps"]) == pytest.approx(25.0, abs=0.5)
+    assert reply["text"] == "Keeping the lane at 25 m/s."
+
+
+def test_expert_slows_for_a_slow_car_ahead_and_the_lane_keeper_does_not():
+    expert, keeper = Expert(), LaneKeeper(speed=20.0)
+    env, u = _started(expert, "highway", vehicles_count=3)
+    keeper.begin(u, SCENARIOS["highway"].plan(u, 0))
+    try:
+        u.vehicle.speed = 20.0
+        _place_ahead(u, gap_m=15.0, speed=5.0)
+        slow, blind = expert.infer({}), keeper.infer({})
+    finally:
+        env.close()
+    assert desired_speed(slow["speed_wps"]) < 17.0  # braking hard ...
+    assert np.linalg.norm(slow["speed_wps"][-1] - slow["speed_wps"][-2]) / 0.25 < 6.0  # ... to the car's speed
+    assert slow["text"].startswith("Slowing down for the car ahead, 15 m")
+    assert desired_speed(blind["speed_wps"]) == pytest.approx(20.0, abs=0.1)
+
+
+def test_expert_waits_for_crossing_traffic_at_the_intersection():
+    expert = Expert()
+    env, u = _started(expert, "intersection", initial_vehicle_count=0, spawn_probability=0.0)
+    try:
+        free = expert.infer({})["speed_wps"]
+        # a car on the priority road (from the east, o1) about to cross in front of the ego
+        from highway_env.vehicle.behavior import IDMVehicle
+
+        ego_s = u.vehicle.lane.local_coordinates(u.vehicle.position)[0]
+        car = IDMVehicle.make_on_lane(u.road, ("o1", "ir1", 0), longitudinal=ego_s,
+                                      speed=9.0)
+        car.plan_route_to("o3")
+        u.road.vehicles.append(car)
+        reply = expert.infer({})
+    finally:
+        env.close()
+    def end_speed(wps):  # m/s over the last 0.25 s of the 2.5 s plan
+        return float(np.linalg.norm(wps[-1] - wps[-2])) / 0.25
+
+    assert end_speed(free) > 8.5  # an empty junction: on at the approach speed
+    assert end_speed(reply["speed_wps"]) < 7.0  # the same junction with a car crossing in time: slowing to stop
+    assert reply["text"].startswith("Yielding to the crossing car")
+
+
+def test_sim_cli_runs_the_expert_without_a_server_and_writes_the_service_runs_files(tmp_path, capsys):
+    from bluevla.service.cli import main
+
+    out = tmp_path / "run"
+    assert main(["sim", "--policy", "expert", "--scenario", "highway", "--episodes", "2", "--seed", "1000",
+                 "--max-steps", "10", "--out", str(out), "--no-progress", "--url", "http://127.0.0.1:1"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(results["_checkpoint"]["records"]) == 2 and summary["policy"] == "expert"
+    assert summary["frames"] == 20 and summary["routes"][0]["status"] == "Failed - Agent timed out"  # --max-steps
+    assert "expert:" in capsys.readouterr().out
+    assert main(["sim", "--policy", "lane-keeper", "--record", "--out", str(tmp_path / "x")]) == 2
+    assert "--record" in capsys.readouterr().err
