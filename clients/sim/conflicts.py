@@ -48,6 +48,10 @@ def predict_path(network: Any, vehicle: Any, times: np.ndarray) -> np.ndarray:
     route = list(getattr(vehicle, "route", None) or [])
     if not route or route[0][:2] != lane_index[:2]:
         route = [lane_index, *route]
+    # explicit lane ids, kept within each edge: highway-env carries the current id onto the next edges and indexes
+    # past the end of one with fewer lanes (roundabout entries)
+    graph = network.graph
+    route = [(a, b, min(lane_index[2] if i is None else i, len(graph[a][b]) - 1)) for a, b, i in route]
     s0 = float(vehicle.lane.local_coordinates(vehicle.position)[0])
     v = max(float(vehicle.speed), 0.0)
     return np.array([network.position_heading_along_route(route, s0 + v * t, 0.0, lane_index)[0] for t in times])

@@ -25,13 +25,15 @@ from typing import Any
 import numpy as np
 
 from bluevla.clients.sim.conflicts import Obstacle, find_obstacles
-from bluevla.clients.sim.route import Route, to_ego_frame
+from bluevla.clients.sim.route import LanePiece, Route, route_from_pieces, to_ego_frame
 
 ROUTE_POINTS = 20  # SimLingo's path: 20 points ...
 ROUTE_SPACING_M = 1.0  # ... about 1 m apart
 SPEED_WPS = 10  # SimLingo's speed waypoints: 10 positions ...
 SPEED_DT_S = 0.25  # ... at 0.25 s steps
 ROLLOUT_SUBSTEPS = 5  # IDM integration steps per 0.25 s
+LANE_CHANGE_PREVIEW_M = 25.0  # route metres ahead in which a lane change waits for a gap
+LET_PASS_M_S = 3.0  # while waiting for a gap, the ego drives this much slower than the vehicle in the way
 
 
 @dataclass(frozen=True)
@@ -115,23 +117,53 @@ class Expert(_RouteDriver):
     def infer(self, obs: dict) -> dict[str, Any]:
         c = self.config
         xy, heading, v = self._pose()
+        route, station, limit = self.route, self.station, self._curve_limit
         cruise = self.reference_speed
-        obstacles = find_obstacles(self.env, self.route, self.station, v, cruise, c)
-        distances, why = self.rollout(v, cruise, obstacles)
-        wps = self._along(distances, xy, heading)
-        return reply(self._path(xy, heading), wps, commentary(why, v, obstacles), obs.get("mode", "direct"))
+        held, blocker_speed = self.held_lane(v)
+        if held is not None:  # the route's lane change is not safe yet: follow the ego's lane for this decision
+            route, station, limit = held, held.project(xy, near=0.0)[0], curve_speed_limit(held, c.lateral_accel)
+            cruise = min(cruise, max(blocker_speed - LET_PASS_M_S, 0.0))  # drop behind it to open the gap
+        go = free_speed(route, limit, station + 10.0, cruise, c)
+        obstacles = find_obstacles(self.env, route, station, v, go, c)
+        distances, why = self.rollout(v, cruise, obstacles, route, station, limit)
+        along = ROUTE_SPACING_M * np.arange(1, ROUTE_POINTS + 1)
+        path = to_ego_frame(np.stack([route.point_at(station + d) for d in along]), xy, heading)  # (20, 2)
+        wps = to_ego_frame(np.stack([route.point_at(station + d) for d in distances]), xy, heading)  # (10, 2)
+        text = commentary(why, v, obstacles)
+        if held is not None and why != "obstacle":
+            text = f"Waiting for a gap to change lanes at {v:.0f} m/s."
+        return reply(path, wps, text, obs.get("mode", "direct"))
 
-    def free_speed(self, station: float, cruise: float) -> float:
-        """m/s allowed at `station`: the cruise speed, and every curve ahead reachable at comfortable braking."""
-        c = self.config
-        stations = self.route.stations
-        ahead = (stations >= station) & (stations <= station + c.curve_preview_m)
-        if not ahead.any():
-            return cruise
-        reach = np.sqrt(self._curve_limit[ahead] ** 2 + 2.0 * c.comfort_decel * (stations[ahead] - station))
-        return float(min(cruise, reach.min()))
+    def held_lane(self, v: float) -> tuple[Route | None, float]:
+        """The ego's own lane ahead as a route, while the route changes lanes within LANE_CHANGE_PREVIEW_M and a
+        vehicle in the lane it changes to is beside the ego or closing in (the gap too small for the speed
+        difference), and that vehicle's speed (m/s); (None, inf) when the lane change may go on, or there is none."""
+        ego = self.env.vehicle
+        lane = ego.lane
+        s_e, _ = lane.local_coordinates(ego.position)
+        if lane.length - s_e < LANE_CHANGE_PREVIEW_M:  # the lane ends: the change cannot wait
+            return None, np.inf
+        offsets = np.array([lane.local_coordinates(self.route.point_at(self.station + d))[1]
+                            for d in np.linspace(3.0, LANE_CHANGE_PREVIEW_M, 6)])  # m beside the ego's lane
+        side = float(offsets[np.argmax(np.abs(offsets))])
+        if abs(side) < 1.0:
+            return None, np.inf
+        for other in self.env.road.vehicles:
+            if other is ego:
+                continue
+            s_o, l_o = lane.local_coordinates(other.position)
+            if not (np.sign(l_o) == np.sign(side) and 2.0 < abs(l_o) < 6.0):  # not in the adjacent lane there
+                continue
+            closing = float(other.speed) - v  # m/s, > 0: it comes up from behind
+            rear = self.config.vehicle_length_m + 3.0 + 2.5 * max(closing, 0.0)
+            front = self.config.vehicle_length_m + 3.0 + 2.5 * max(-closing, 0.0)
+            if -rear < s_o - s_e < front:
+                piece = LanePiece(lane, float(s_e), float(min(s_e + 80.0, lane.length)), tuple(ego.lane_index[:2]))
+                return route_from_pieces([piece]), float(other.speed)
+        return None, np.inf
 
-    def rollout(self, v: float, cruise: float, obstacles: list[Obstacle]) -> tuple[np.ndarray, str]:
+    def rollout(self, v: float, cruise: float, obstacles: list[Obstacle], route: Route, station: float,
+                limit: np.ndarray) -> tuple[np.ndarray, str]:
         """IDM from speed `v` behind the obstacles (each moving on at its own speed) → (10,) metres along the route
         at 0.25 s steps, and what limited the speed at the start ("obstacle", "curve" or "cruise")."""
         c = self.config
@@ -140,7 +172,7 @@ class Expert(_RouteDriver):
         gaps = np.array([o.gap_m for o in obstacles]) if obstacles else np.zeros(0)
         speeds = np.array([o.speed for o in obstacles]) if obstacles else np.zeros(0)
         for step in range(SPEED_WPS * ROLLOUT_SUBSTEPS):
-            v0 = max(self.free_speed(self.station + s, cruise), 0.5)
+            v0 = max(free_speed(route, limit, station + s, cruise, c), 0.5)
             free = 1.0 - (v / v0) ** c.delta
             interaction = 0.0
             if len(gaps):
@@ -158,6 +190,16 @@ class Expert(_RouteDriver):
             if (step + 1) % ROLLOUT_SUBSTEPS == 0:
                 out.append(s)
         return np.asarray(out), why or "cruise"
+
+
+def free_speed(route: Route, limit: np.ndarray, station: float, cruise: float, c: ExpertConfig) -> float:
+    """m/s allowed at `station`: the cruise speed, and every curve ahead (`limit`, m/s per route point) reachable
+    from here at comfortable braking."""
+    ahead = (route.stations >= station) & (route.stations <= station + c.curve_preview_m)
+    if not ahead.any():
+        return cruise
+    reach = np.sqrt(limit[ahead] ** 2 + 2.0 * c.comfort_decel * (route.stations[ahead] - station))
+    return float(min(cruise, reach.min()))
 
 
 def curve_speed_limit(route: Route, lateral_accel: float) -> np.ndarray:
