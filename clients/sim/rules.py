@@ -15,8 +15,9 @@ Route completion is the furthest point of the route reached, in percent (`score_
 The blocked rule, in the leaderboard's spirit: it ends a route whose agent has stopped for good, never a wait that
 traffic asks for. The leaderboard's 180 s outlasts every route here (their time limits are 25–70 s), so it would
 never fire; 10 s ended normal waits at the intersection (a gap in crossing traffic can take that long). 20 s is
-longer than any wait the privileged expert needed over the measured seeds, and shorter than the time limits of the
-longer routes (racetrack, roundabout), where it still ends a stuck agent early. Like the leaderboard's, it counts
+several times the privileged expert's longest wait at the intersection (3 s over 30 held-out routes,
+docs/simulator.md), and shorter than the time limits of the longer routes (racetrack, roundabout), where it still
+ends a stuck agent early. Like the leaderboard's, it counts
 standing still, not the reason: an agent behind a wreck is blocked too (envs.py tows wrecks after 2 s).
 """
 
