@@ -57,12 +57,14 @@ class Route:
         s = float(station)
         if s <= self.length:
             s = max(s, 0.0)
-            return np.array([np.interp(s, self.stations, self.points[:, 0]), np.interp(s, self.stations, self.points[:, 1])])
+            return np.array([np.interp(s, self.stations, self.points[:, 0]),
+                             np.interp(s, self.stations, self.points[:, 1])])
         tail = self.points[-1] - self.points[-2]
         tail = tail / max(np.linalg.norm(tail), 1e-9)
         return self.points[-1] + tail * (s - self.length)
 
-    def project(self, xy: np.ndarray, near: float = 0.0, window: tuple[float, float] = (-10.0, 60.0)) -> tuple[float, float]:
+    def project(self, xy: np.ndarray, near: float = 0.0,
+                window: tuple[float, float] = (-10.0, 60.0)) -> tuple[float, float]:
         """(station, distance): the closest route point to `xy` among segments within `window` metres of station
         `near` (a window, so a loop or a road passing close to itself does not make progress jump)."""
         lo, hi = near + window[0], near + window[1]
@@ -72,7 +74,8 @@ class Route:
         if len(a) == 0:
             return float(self.stations[i0]), float(np.linalg.norm(self.points[i0] - xy))
         ab = b - a
-        t = np.clip(np.einsum("ij,ij->i", np.asarray(xy) - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+        along = np.einsum("ij,ij->i", np.asarray(xy) - a, ab)
+        t = np.clip(along / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
         closest = a + ab * t[:, None]
         dist = np.linalg.norm(closest - np.asarray(xy), axis=1)
         k = int(np.argmin(dist))
@@ -127,6 +130,17 @@ def route_from_pieces(pieces: Sequence[LanePiece], spacing: float = SAMPLE_SPACI
     stations = stations[np.concatenate([np.diff(stations) > 1e-6, [True]])]
     even = np.stack([np.interp(stations, arclen, points[:, 0]), np.interp(stations, arclen, points[:, 1])], axis=1)
     return Route(points=even, stations=stations, edges=frozenset(p.edge for p in pieces))
+
+
+def truncated(route: Route, length: float) -> Route:
+    """The first `length` metres of `route`, its new end interpolated: a route exactly as long as planned (lane
+    pieces give their own lane's length, which differs between the lanes of a curve and shrinks at lane changes)."""
+    if not 0.0 < length <= route.length:
+        raise ValueError(f"route: cannot cut a {route.length:.1f} m route to {length:.1f} m")
+    keep = route.stations < length - 1e-6  # (n,)
+    stations = np.append(route.stations[keep], length)
+    return Route(points=np.concatenate([route.points[keep], route.point_at(length)[None]]), stations=stations,
+                 edges=route.edges)
 
 
 @dataclass

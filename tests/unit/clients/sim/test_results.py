@@ -9,8 +9,17 @@ import numpy as np
 import pytest
 
 from bluevla.clients.leaderboard import is_success
-from bluevla.clients.sim.results import (INFRACTION_KINDS, STATUS_COLLISION, STATUS_COMPLETED, RouteResult,
-                                 location, manifest_entry, results_document, update_manifest, write_json)
+from bluevla.clients.sim.results import (
+    INFRACTION_KINDS,
+    STATUS_COLLISION,
+    STATUS_COMPLETED,
+    RouteResult,
+    location,
+    manifest_entry,
+    results_document,
+    update_manifest,
+    write_json,
+)
 from bluevla.clients.sim.route import LanePiece, route_from_pieces
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
 
@@ -50,7 +59,8 @@ def test_scores_totals_and_success_follow_the_leaderboard():
                     {"collisions_vehicle": [f"Agent collided against object with type=vehicle.IDMVehicle and id=3 at "
                                             f"{location(1.5, -2.25)} at time=3.000s [Agent Step: 15]"]})
     outside = _result("RouteScenario_highway_2", outside=2.95, infractions={
-        "outside_route_lanes": ["Agent went outside its route lanes for about 5.0 meters (2.95% of the completed route)"]})
+        "outside_route_lanes": [
+            "Agent went outside its route lanes for about 5.0 meters (2.95% of the completed route)"]})
     records = [_result().record(), crash.record(), outside.record()]
     assert records[1]["scores"] == {"score_route": 40.0, "score_penalty": 0.6, "score_composed": 24.0}
     assert records[2]["scores"]["score_penalty"] == pytest.approx(0.9705)

@@ -67,7 +67,8 @@ def test_lane_change_is_a_gentle_diagonal_and_junction_gaps_join_directly():
     steps = np.linalg.norm(np.diff(route.points, axis=0), axis=1)
     assert steps.max() < 1.2  # no jump
     lateral_at = lambda x: float(np.interp(x, route.points[:, 0], route.points[:, 1]))  # noqa: E731
-    assert lateral_at(70.0) == pytest.approx(0.0, abs=1e-6) and lateral_at(90.0) == pytest.approx(4 * 14 / 24, abs=0.05)  # 6 m along per m across
+    assert lateral_at(70.0) == pytest.approx(0.0, abs=1e-6)
+    assert lateral_at(90.0) == pytest.approx(4 * 14 / 24, abs=0.05)  # 6 m along per m across
     assert route.length == pytest.approx(76 + np.hypot(24, 4) + 100, abs=0.05)
     # a lane that starts 3 m *ahead* of the previous end (a junction gap) is joined without cutting
     lane_c = StraightLane((103, 0), (150, 0))
@@ -86,3 +87,15 @@ def test_progress_is_furthest_reached_and_does_not_jump_across_a_loop():
     progress.update(np.array([4.0, 0.0]))
     assert progress.best_station == pytest.approx(9.0, abs=0.1)  # completion keeps the furthest point
     assert 0 < progress.completion < 100
+
+
+def test_truncated_cuts_a_route_to_the_exact_length():
+    from bluevla.clients.sim.route import Route, truncated
+
+    points = np.stack([np.arange(0.0, 11.0), np.zeros(11)], axis=1)
+    route = Route(points=points, stations=np.arange(0.0, 11.0), edges=frozenset({("a", "b")}))
+    cut = truncated(route, 7.5)
+    assert cut.length == 7.5 and cut.points[-1].tolist() == [7.5, 0.0] and len(cut.points) == 9
+    assert cut.edges == route.edges
+    with pytest.raises(ValueError, match="cannot cut"):
+        truncated(route, 12.0)
