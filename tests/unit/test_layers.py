@@ -51,16 +51,22 @@ def test_ast_check_sees_imports_inside_functions(tmp_path):
     assert {"torch", "fastapi"} <= imported_roots(sneaky)
 
 
-def _loaded_after_importing(names: list[str]) -> set[str]:
+def _loaded_modules_after(names: list[str]) -> set[str]:
+    """Every module in sys.modules after importing `names` in a fresh interpreter."""
     code = (
         "import importlib, json, sys\n"
         f"for name in {names!r}:\n"
         "    importlib.import_module(name)\n"
-        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n"
+        "print(json.dumps(sorted(sys.modules)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr
     return set(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def _loaded_after_importing(names: list[str]) -> set[str]:
+    """Top-level package names loaded after importing `names`."""
+    return {m.split(".")[0] for m in _loaded_modules_after(names)}
 
 
 def test_importing_every_clients_module_loads_no_heavy_stack():
@@ -154,14 +160,3 @@ def test_serving_loads_no_toolkit_no_exporter():
     assert not any(m.startswith("onnxscript") for m in loaded)
     assert "bluevla.models.gate_mlp" in loaded  # the default gate's ONNX graph is written directly
 
-
-def _loaded_modules_after(names: list[str]) -> set[str]:
-    code = (
-        "import importlib, json, sys\n"
-        f"for name in {names!r}:\n"
-        "    importlib.import_module(name)\n"
-        "print(json.dumps(sorted(sys.modules)))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
-    assert out.returncode == 0, out.stderr
-    return set(json.loads(out.stdout.strip().splitlines()[-1]))
