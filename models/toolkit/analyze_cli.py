@@ -23,7 +23,8 @@ def _write_json(report: dict, out: str | None) -> None:
 def _results(args: argparse.Namespace) -> int:
     from bluevla.models.toolkit.analyze_results import analyze_results, format_report
 
-    report = analyze_results(args.files, routes_dir=args.routes)
+    report = analyze_results(args.files, routes_dir=args.routes, junctions_path=args.junctions,
+                             ability_script=args.ability_script)
     print(format_report(report))
     _write_json(report, args.json)
     return 0
@@ -39,17 +40,27 @@ def _impact(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from bluevla.models.toolkit.analyze_results import ABILITY_SCRIPTS, DEFAULT_ABILITY_SCRIPT
+
     analyze = subparsers.add_parser("analyze", help="analyse closed-loop results (metrics, language impact)")
     sub = analyze.add_subparsers(dest="analyze_command", metavar="ANALYSIS", required=True)
 
     results = sub.add_parser(
         "results",
         help="Bench2Drive driving score, success rate, route completion, infraction score, abilities",
-        description="Per result file and mean ± std over files. Missing routes are listed and count as 0.",
+        description="Per result file (means over the records present, as Bench2Drive's merge_route_json.py; "
+                    "missing routes are listed and a ÷-expected figure is given beside) and mean ± population std "
+                    "over files (sample std in the JSON).",
     )
     results.add_argument("files", nargs="+", metavar="FILE", help="leaderboard result JSON files")
     results.add_argument("--routes", metavar="DIR", default=None,
                          help="folder of Bench2Drive route XMLs: the expected routes and their scenario types")
+    results.add_argument("--junctions", metavar="FILE", default=None,
+                         help="per-route junction positions (python -m bluevla.clients.carla_agent junctions): "
+                              "apply Bench2Drive's Traffic_Signs junction check; without it, success only")
+    results.add_argument("--ability-script", choices=ABILITY_SCRIPTS, default=DEFAULT_ABILITY_SCRIPT,
+                         help="version of Bench2Drive's ability script whose lists and Traffic_Signs rule to use "
+                              f"(default {DEFAULT_ABILITY_SCRIPT})")
     results.add_argument("--json", metavar="OUT", default=None, help="write the report as JSON")
     results.set_defaults(func=_results)
 

@@ -194,6 +194,51 @@ def load_route_scenarios(directory: str | Path) -> dict[str, str]:
     return scenarios
 
 
+JUNCTIONS_FORMAT = "bluevla.route_junctions/1"
+
+
+@dataclass(frozen=True)
+class RouteJunction:
+    """Where a route first enters a junction, on the waypoint trace Bench2Drive's ability script builds: CARLA's
+    GlobalRoutePlanner at 1 m between consecutive `<position>`s of the route XML, traces concatenated."""
+
+    waypoints: int  # length of the traced route
+    first_junction: int | None  # 1-based position of its first `is_junction` waypoint; None when it has none
+    town: str = ""
+
+
+def load_route_junctions(path: str | Path) -> dict[str, RouteJunction]:
+    """route key → RouteJunction from a junctions file (`python -m bluevla.clients.carla_agent junctions` writes
+    one; format in docs/toolkit.md): `{"format": "bluevla.route_junctions/1", "routes": {"4937": {"waypoints": 311,
+    "first_junction": 57, "town": "Town12"}, …}}`. Errors name the file and the route."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--junctions: file not found: {path}")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict) or data.get("format") != JUNCTIONS_FORMAT:
+        found = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise _field_error(path, "format", f"expected {JUNCTIONS_FORMAT!r}, got {found!r}")
+    routes = data.get("routes")
+    if not isinstance(routes, dict) or not routes:
+        raise _field_error(path, "routes", "expected a non-empty object route id -> {waypoints, first_junction}")
+    junctions: dict[str, RouteJunction] = {}
+    for key, entry in routes.items():
+        where = f"routes.{key}"
+        if not isinstance(entry, dict):
+            raise _field_error(path, where, f"expected an object, got {entry!r}")
+        count, first = entry.get("waypoints"), entry.get("first_junction")
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise _field_error(path, f"{where}.waypoints", f"expected a positive integer, got {count!r}")
+        if first is not None and (isinstance(first, bool) or not isinstance(first, int) or not 1 <= first <= count):
+            raise _field_error(path, f"{where}.first_junction", f"expected null or an integer in 1..{count}, "
+                               f"got {first!r}")
+        junctions[route_key(key)] = RouteJunction(count, first, str(entry.get("town", "") or ""))
+    return junctions
+
+
 @dataclass(frozen=True)
 class Run:
     """One closed-loop run listed in a manifest."""
@@ -247,8 +292,11 @@ __all__ = [
     "InfractionLocation",
     "ResultFile",
     "RouteOutcome",
+    "JUNCTIONS_FORMAT",
+    "RouteJunction",
     "Run",
     "load_manifest",
+    "load_route_junctions",
     "load_results",
     "load_route_scenarios",
     "parse_location",

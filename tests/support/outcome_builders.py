@@ -54,3 +54,11 @@ def seed_outcomes(tmp: Path, mode: str, seed: int, successes: dict[str, bool], r
     records = [record(f"RouteScenario_{key}_rep{rep}", success=ok) for key, ok in successes.items()]
     write_results(tmp / name, records)
     return {"mode": mode, "seed": seed, "results": name, "features": None}
+
+
+def write_junctions(path: Path, routes: dict[str, tuple[int, int | None]], **extra) -> Path:
+    """A junctions file (route key → (waypoints, first_junction)) in the analyzer's format."""
+    data = {"format": "bluevla.route_junctions/1", **extra,
+            "routes": {key: {"waypoints": n, "first_junction": first} for key, (n, first) in routes.items()}}
+    path.write_text(json.dumps(data))
+    return path

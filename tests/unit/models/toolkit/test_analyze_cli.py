@@ -6,7 +6,7 @@ import json
 
 from bluevla.service.cli import main
 
-from outcome_builders import seed_outcomes, write_manifest
+from outcome_builders import record, seed_outcomes, write_junctions, write_manifest, write_results
 
 FILE_KEYS = {"path", "n_routes", "missing_routes", "driving_score", "success_rate", "route_completion",
              "infraction_score", "abilities"}
@@ -21,7 +21,7 @@ def test_analyze_results_json_schema_on_the_release_file(shared_data, tmp_path, 
                "--json", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "Traffic_Signs is scored by success alone" in printed and "MISMATCH" not in printed
+    assert "Traffic_Signs: SUCCESS ONLY" in printed and "MISMATCH" not in printed
     assert "bench2drive_merged_1.json" in printed and "220/220" in printed
     report = json.loads(out.read_text())
     assert {"files", "mean", "std"} <= set(report)
@@ -33,6 +33,23 @@ def test_analyze_results_json_schema_on_the_release_file(shared_data, tmp_path, 
     assert set(report["mean"]) >= {"driving_score", "success_rate", "route_completion", "infraction_score",
                                    "abilities"}
     assert report["mean"]["driving_score"] == entry["driving_score"] and report["std"]["driving_score"] == 0.0
+    assert report["std_ddof"] == 0 and report["traffic_signs_rule"] == "success only"
+
+
+def test_analyze_results_applies_a_junctions_file(tmp_path, capsys):
+    records = [record("RouteScenario_7_rep0", scenario="T_Junction_1"),
+               record("RouteScenario_8_rep0", scenario="T_Junction_2", status="Failed - Agent timed out",
+                      score_route=90.0)]
+    results = write_results(tmp_path / "r.json", records)
+    junctions = write_junctions(tmp_path / "junctions.json", {"7": (200, 20), "8": (200, 20)})
+    out = tmp_path / "report.json"
+    assert main(["analyze", "results", str(results), "--junctions", str(junctions), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Bench2Drive 0.0.3 rule" in printed and "junctions.json" in printed
+    report = json.loads(out.read_text())
+    assert report["files"][0]["abilities"]["Traffic_Signs"] == 75.0  # (1 success + 2 junction passes) / 4
+    assert main(["analyze", "results", str(results), "--junctions", str(tmp_path / "nope.json")]) == 2
+    assert "--junctions: file not found" in capsys.readouterr().err
 
 
 def test_analyze_results_reports_missing_routes(shared_data, tmp_path, capsys):
