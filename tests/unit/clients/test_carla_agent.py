@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -17,11 +19,17 @@ from bluevla.clients.carla_agent import (
     SPEED_ID,
     CarlaDriver,
     compass_to_yaw,
+    driver_for_run,
     gnss_to_world,
+    junction_entry,
     load_agent_config,
+    read_route_positions,
+    route_from_agent_config,
     simlingo_sensors,
+    trace_positions,
 )
 from bluevla.clients.policy_client import ReplyTimeout
+from bluevla.clients.protocol import parse_observation
 
 R = carla_agent.EARTH_RADIUS_M
 
@@ -166,5 +174,109 @@ def test_agent_config_from_file_and_env(tmp_path, monkeypatch):
 def test_leaderboard_subclass_only_with_carla():
     if importlib.util.find_spec("carla") is not None:
         pytest.skip("CARLA is installed here")
-    assert carla_agent.AutonomousAgent is None  # no CARLA here: the module still imports
-    assert not hasattr(carla_agent, "BlueVLAAgent")
+    assert carla_agent.get_entry_point() == "BlueVLAAgent"
+    assert not hasattr(carla_agent, "BlueVLAAgent")  # built on access, and only with CARLA
+    with pytest.raises(AttributeError, match="needs CARLA"):
+        carla_agent.BlueVLAAgent  # noqa: B018
+
+
+class _ImportSpy:
+    """A meta-path finder that only records which top-level modules were asked for."""
+
+    def __init__(self) -> None:
+        self.asked: list[str] = []
+
+    def find_spec(self, name, path=None, target=None):
+        self.asked.append(name.split(".")[0])
+        return None
+
+
+def test_module_import_never_imports_carla(monkeypatch):
+    spy = _ImportSpy()
+    monkeypatch.setattr(sys, "meta_path", [spy, *sys.meta_path])
+    for name in ("carla", "leaderboard", "agents"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    importlib.reload(carla_agent)
+    assert not {"carla", "leaderboard", "agents"} & set(spy.asked)
+
+
+def test_route_and_seed_from_bench2drives_agent_config(tmp_path, monkeypatch):
+    monkeypatch.delenv("BLUEVLA_SEED", raising=False)
+    save = "RouteScenario_4937_rep2_Town12_SignalizedJunctionRightTurn_1_0_04_10_10_11_15"
+    assert route_from_agent_config(f"conf.json+{save}") == ("conf.json", "RouteScenario_4937_rep2", 2)
+    # the evaluator appends once per route of a run: the last one is this route's
+    older = "RouteScenario_11_rep0_Town01_Accident_1_3_01_01_00_00_00"
+    assert route_from_agent_config(f"conf.json+{older}+{save}")[:2] == ("conf.json", "RouteScenario_4937_rep2")
+    assert route_from_agent_config(f"+{save}") == (None, "RouteScenario_4937_rep2", 2)  # empty --agent-config
+    assert route_from_agent_config("plain.json") == ("plain.json", None, None)  # CARLA's own leaderboard
+    assert route_from_agent_config(None) == (None, None, None)
+    conf = tmp_path / "agent.json"
+    conf.write_text(json.dumps({"mode": "language", "seed": 7}))
+    driver = driver_for_run(PursuitPolicy(), f"{conf}+{save}")
+    assert (driver.route_id, driver.seed, driver.mode) == ("RouteScenario_4937_rep2", 7, "language")
+    assert driver_for_run(PursuitPolicy(), f"+{save}").seed == 2  # no seed given: the repetition index
+    monkeypatch.setenv("BLUEVLA_SEED", "x1")
+    with pytest.raises(ValueError, match="BLUEVLA_SEED"):
+        driver_for_run(PursuitPolicy(), f"+{save}")
+
+
+def test_frames_carry_route_seed_and_the_last_steer():
+    policy = PursuitPolicy()
+    driver = CarlaDriver(policy, route_id="RouteScenario_4937_rep0", seed=3)
+    driver.set_route_gps([location_to_gps(x, y) for x, y in ((0.0, -10.0), (-8.0, -14.0), (-16.0, -16.0))])
+    driver.planner._route.pop(0)  # aim at the point off to the left: the first control steers left
+    first = driver.step(sensors(0.0, -10.0, yaw=-math.pi / 2, speed=3.0))
+    second = driver.step(sensors(0.0, -10.0, yaw=-math.pi / 2, speed=3.0, frame=1))
+    sent = list(policy.observations)
+    assert [o["route_id"] for o in sent] == ["RouteScenario_4937_rep0"] * 2 and [o["seed"] for o in sent] == [3, 3]
+    assert sent[0]["ego"]["steer"] == 0.0  # nothing applied before the first tick
+    assert first.control.steer < 0 and sent[1]["ego"]["steer"] == pytest.approx(first.control.steer)
+    assert second.control.steer < 0
+    parsed = parse_observation(sent[1])  # the service accepts them and keeps route, seed, steer
+    assert parsed.seed == 3 and parsed.route_id == "RouteScenario_4937_rep0"
+    assert parsed.ego.steer == pytest.approx(first.control.steer)
+    driver.reset()
+    driver.step(sensors(0.0, -10.0, yaw=-math.pi / 2, speed=3.0))
+    assert policy.observations[-1]["ego"]["steer"] == 0.0 and "seed" in policy.observations[-1]
+    unseeded = CarlaDriver(PursuitPolicy())
+    unseeded.set_route_gps([location_to_gps(30.0, 0.0)])
+    assert "seed" not in unseeded.observation(sensors(0.0, 0.0, 0.0, 1.0))[0]  # no seed known: none sent
+
+
+def test_junction_entry_counts_like_the_ability_script():
+    assert junction_entry([False, False, True, True, False]) == {"waypoints": 5, "first_junction": 3}
+    assert junction_entry([True]) == {"waypoints": 1, "first_junction": 1}
+    assert junction_entry([False, False]) == {"waypoints": 2, "first_junction": None}
+
+
+def test_trace_positions_concatenates_segment_traces():
+    def trace(a, b):  # one waypoint per metre from a (inclusive) to b (inclusive), as (waypoint, option)
+        return [((a + i), "LANEFOLLOW") for i in range(b - a + 1)]
+
+    assert trace_positions([0, 2, 3], trace) == [0, 1, 2, 2, 3]  # segment ends repeat, as upstream
+    assert trace_positions([5], trace) == []
+
+
+def test_route_positions_from_a_route_xml(tmp_path):
+    xml = tmp_path / "routes.xml"
+    xml.write_text('<routes><route id="4937" town="Town12"><waypoints><position x="1.0" y="2.0" z="0.0"/>'
+                   '<position x="3.5" y="-4.0" z="0.5"/></waypoints></route>'
+                   '<route id="9" town="Town01"><waypoints><position x="1" y="2" z="0"/></waypoints></route></routes>')
+    with pytest.raises(ValueError, match="route '9' needs an id and at least two"):
+        read_route_positions(xml)
+    xml.write_text('<routes><route id="4937" town="Town12"><waypoints><position x="1.0" y="2.0" z="0.0"/>'
+                   '<position x="3.5" y="-4.0" z="0.5"/></waypoints></route></routes>')
+    assert read_route_positions(xml) == [{"id": "4937", "town": "Town12",
+                                          "positions": [(1.0, 2.0, 0.0), (3.5, -4.0, 0.5)]}]
+
+
+def test_junctions_command_checks_its_paths_before_carla(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        carla_agent.main(["junctions", "--routes", str(tmp_path / "absent.xml"), "--out", str(tmp_path / "j.json")])
+    assert "--routes: file not found" in capsys.readouterr().err
+
+
+def test_released_routes_have_positions(shared_data):
+    routes = [r for path in sorted((shared_data / "blue_release" / "routes").glob("*.xml"))
+              for r in read_route_positions(path)]
+    assert len(routes) == 220 and all(len(r["positions"]) >= 2 and r["town"] for r in routes)
