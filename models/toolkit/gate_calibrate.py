@@ -1,5 +1,11 @@
 """Threshold calibration: the gate threshold that gives a target language-activation ratio on recorded frames.
 
+This is a serving convenience, not BLUE's method: the method fixes θ = 0.66 (`DEFAULT_THRESHOLD`, the released
+gate's `recommended_threshold`; on NAVSIM the paper selects θ on a held-out 10 %, which `bluevla gate train
+--val-fraction 0.1 --choose-threshold f1` does). Calibration picks a threshold for a wanted share of language
+frames on your own traffic (an untrained or foreign gate, a latency budget), or matches a baseline gate's ratio to
+the learned one's for a comparison at equal cost.
+
 Scores come from recorded features (`FeatureRecorder` directories): the gate probability recorded at serving
 time, the probability recomputed from the recorded hidden states through a given ONNX gate, or a kinematic
 feature (for the speed / acceleration / steering baselines, in that feature's units). The activation ratio at

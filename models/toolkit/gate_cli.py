@@ -42,13 +42,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--epochs", type=int, default=100)
     train.add_argument("--batch-size", type=int, default=512)
     train.add_argument("--pos-weight", type=float, default=1.0, help="BCE weight on positive frames")
-    train.add_argument("--val-fraction", type=float, default=0.2, help="fraction of routes held out")
+    train.add_argument("--val-fraction", type=float, default=0.0,
+                       help="fraction of routes held out, stratified by route label (default 0: the release "
+                            "trains on all data and keeps the last epoch)")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD)
+    train.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD,
+                       help=f"decision threshold θ (default {DEFAULT_THRESHOLD}, the method's)")
     train.add_argument("--choose-threshold", choices=["f1"], default=None,
-                       help="choose the threshold on validation (max F1) instead of --threshold")
+                       help="choose θ on the held-out routes (max F1; the paper's NAVSIM recipe) instead")
     train.add_argument("--target-ratio", type=float, default=None,
-                       help="choose the threshold giving this activation ratio on validation")
+                       help="serving convenience: choose θ giving this activation ratio on the held-out routes")
     train.add_argument("--json", type=Path, default=None, help="write the metrics report here")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
@@ -61,7 +64,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("--check-inputs", type=Path, default=None, help="features DIR, .npy or .npz with 'hidden'")
     export.set_defaults(func=_export)
 
-    cal = sub.add_parser("calibrate", help="threshold for a target activation ratio from recorded features")
+    cal = sub.add_parser("calibrate", help="threshold for a target activation ratio from recorded features",
+                         description=f"A serving convenience, not BLUE's method (which fixes θ = "
+                                     f"{DEFAULT_THRESHOLD}): the threshold giving a wanted share of language frames "
+                                     "on recorded traffic.")
     cal.add_argument("--features", type=Path, required=True, help="features DIR (or .npz with gate_prob / hidden)")
     cal.add_argument("--target-ratio", type=float, default=0.214, help="wanted fraction of frames with language")
     cal.add_argument("--score", default="gate_prob", choices=["gate_prob", "speed", "acceleration", "steering"],
@@ -126,13 +132,16 @@ def _train(args: argparse.Namespace) -> int:
     config = TrainConfig(hidden_dim=args.hidden_dim, dropout=args.dropout, lr=args.lr,
                          weight_decay=args.weight_decay, epochs=args.epochs, batch_size=args.batch_size,
                          pos_weight=args.pos_weight, val_fraction=args.val_fraction, seed=args.seed)
-    print(f"training on {len(data.label)} frames ({int(data.label.sum())} positive), "
-          f"{len(set(data.route_id.tolist()))} routes, d={data.hidden.shape[1]}", file=sys.stderr)
+    cleaned = ", after redundancy cleaning" if args.manifest is not None or args.features.is_dir() else ""
+    print(f"training on {len(data.label)} frames ({int(data.label.sum())} positive{cleaned}), "
+          f"{len(set(data.route_id.tolist()))} routes, d={data.hidden.shape[1]}, "
+          + (f"{args.val_fraction:g} of routes held out" if args.val_fraction else
+             "no hold-out (the release's recipe: all data, last epoch)"), file=sys.stderr)
     result, threshold = train_gate(data, config, threshold=args.threshold, progress=not args.no_progress,
                                    choose_threshold=args.choose_threshold, target_ratio=args.target_ratio)
     source = {"type": "trained", **data_source, "config": dataclasses.asdict(config),
               "val_metrics": result.val_metrics, "train_metrics": result.train_metrics}
-    check = result.val_hidden[:4096] if len(result.val_hidden) else None
+    check = result.val_hidden[:4096] if len(result.val_hidden) else data.hidden[:4096]
     meta = export_gate(result.module, args.out, threshold=threshold, source=source, check_inputs=check,
                        seed=args.seed)
     print(format_metrics("train", result.train_metrics))
@@ -160,6 +169,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     print(format_table(result))
     print(f"{args.score}: threshold {result.threshold:.6g} gives activation ratio {result.achieved_ratio:.4f} "
           f"on {result.n_frames} frames (target {args.target_ratio})")
+    if args.score == "gate_prob":
+        print(f"(a serving calibration; BLUE's method serves the learned gate at θ = {DEFAULT_THRESHOLD})")
     if args.json is not None:
         _write_json(args.json, result.to_dict())
     return 0

@@ -1,9 +1,11 @@
 """Train a gate MLP on labelled hidden states with BLUE's recipe, validate on held-out routes, export checked ONNX.
 
 Recipe (paper appendix, release config): Linear(d,128) → ReLU → Dropout(0.5) → Linear(128,1) → sigmoid, BCE,
-Adam lr 1e-3 with weight decay 0.05, cosine learning-rate schedule over the epochs, batch 512, 100 epochs.
-Validation holds out whole routes (frames of one route are near-duplicates: a frame-level split would leak),
-stratified so both route classes appear in it when they can.
+Adam lr 1e-3 with weight decay 0.05, cosine learning-rate schedule over the epochs, batch 512, 100 epochs. As the
+release (`test_ratio` 0), the default trains on all the data and keeps the model of the last epoch (no
+best-epoch selection). A hold-out (`val_fraction` > 0) is an option: whole routes (frames of one route are
+near-duplicates: a frame-level split would leak), stratified by route label, each class keeping at least one
+route in training. Training data with one class only is refused: a gate learnt from it says nothing.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ class TrainConfig:
     epochs: int = 100
     batch_size: int = 512
     pos_weight: float = 1.0  # BCE weight on positive frames
-    val_fraction: float = 0.2  # of routes
+    val_fraction: float = 0.0  # of routes held out; 0 = the release's recipe (train on all, last epoch)
     seed: int = 0
 
 
@@ -63,24 +65,43 @@ class TrainResult:
     losses: list[float]  # mean training loss per epoch
 
 
+def _route_classes(route_id: np.ndarray, label: np.ndarray) -> tuple[list[str], list[str]]:
+    """(positive routes, negative routes): a route is positive when any of its frames is labelled 1."""
+    routes = sorted(set(route_id.tolist()))
+    positive = [r for r in routes if label[route_id == r].max() >= 0.5]
+    return positive, [r for r in routes if r not in set(positive)]
+
+
 def split_routes(route_id: np.ndarray, label: np.ndarray, fraction: float, seed: int) -> tuple[list, list]:
-    """(train routes, val routes): about `fraction` of the routes, drawn from positive and negative routes alike."""
+    """(train routes, val routes): round(fraction · n) of each route class held out, at least one of a class with
+    two or more routes, never its last one; refused when that holds out nothing."""
     if not 0.0 <= fraction < 1.0:
         raise ValueError(f"--val-fraction: must be in [0, 1), got {fraction}")
     routes = sorted(set(route_id.tolist()))
-    if fraction == 0.0 or len(routes) < 2:
+    if fraction == 0.0:
         return routes, []
-    positive = {r for r in routes if label[route_id == r].max() >= 0.5}
     rng = np.random.default_rng(seed)
     val: list[str] = []
-    for group in (sorted(positive), sorted(set(routes) - positive)):
-        if group:
-            count = min(len(group) - 1 if len(group) > 1 else 0, max(1, round(fraction * len(group))))
+    for group in _route_classes(route_id, label):
+        if len(group) >= 2:
+            count = min(len(group) - 1, max(1, round(fraction * len(group))))
             val.extend(rng.permutation(group)[:count].tolist())
-    if not val:  # every group had one route: hold out one anyway
-        val = [str(rng.choice(routes))]
+    if not val:
+        positive, negative = _route_classes(route_id, label)
+        raise ValueError(f"--val-fraction {fraction}: {len(positive)} positive and {len(negative)} negative "
+                         "routes; holding out whole routes would take a class's only route out of training. "
+                         "Use --val-fraction 0 (the release's recipe) or more routes")
     train = [r for r in routes if r not in set(val)]
     return train, sorted(val)
+
+
+def require_both_classes(label: np.ndarray, where: str) -> None:
+    """Refuse frames that are all 0 or all 1, naming where they come from."""
+    positives = int((label >= 0.5).sum())
+    if positives in (0, len(label)):
+        kind = "1 (language helps)" if positives else "0 (direct suffices)"
+        raise ValueError(f"{where}: all {len(label)} frames are labelled {kind}; a gate needs both classes "
+                         "(check the labels, or --tau for a manifest)")
 
 
 def _probabilities(module: Any, hidden: np.ndarray) -> np.ndarray:
@@ -101,8 +122,10 @@ def train_gate(data: TrainingData, config: TrainConfig, *, threshold: float = 0.
 
     if config.epochs < 1 or config.batch_size < 1 or config.lr <= 0:
         raise ValueError("--epochs, --batch-size and --lr must be positive")
+    require_both_classes(data.label, "training data")
     train_routes, val_routes = split_routes(data.route_id, data.label, config.val_fraction, config.seed)
     in_val = np.isin(data.route_id, val_routes)
+    require_both_classes(data.label[~in_val], f"training data after holding out {len(val_routes)} routes")
     x_train = torch.from_numpy(np.ascontiguousarray(data.hidden[~in_val], dtype=np.float32))  # (n, d)
     y_train = torch.from_numpy(np.ascontiguousarray(data.label[~in_val], dtype=np.float32))  # (n,)
 
@@ -173,10 +196,15 @@ def load_npz_dataset(path: str | Path) -> TrainingData:
     return TrainingData(np.asarray(hidden, np.float32), np.asarray(label, np.float32), route.astype(str))
 
 
-def load_features_with_labels(directory: str | Path, labels_path: str | Path | None = None) -> TrainingData:
+def load_features_with_labels(directory: str | Path, labels_path: str | Path | None = None, *,
+                              cleaning_threshold: float | None = None,
+                              cleaning_alpha: float | None = None) -> TrainingData:
     """Recorded features (a FeatureRecorder directory) with route labels from a JSON {route_id: 0 | 1}
-    (`labels.json` inside the directory unless given); frames of unlabelled routes are left out."""
+    (`labels.json` inside the directory unless given); frames of unlabelled routes are left out. The frames are
+    cleaned as the manifest path cleans them (`bluevla.models.toolkit.labels.clean_redundant` per seed, mode and
+    route, in frame order; LabelConfig's threshold and alpha unless given)."""
     from bluevla.models.features import read_features
+    from bluevla.models.toolkit.labels import LabelConfig, clean_redundant
 
     directory = Path(directory)
     labels_path = Path(labels_path) if labels_path is not None else directory / "labels.json"
@@ -191,8 +219,19 @@ def load_features_with_labels(directory: str | Path, labels_path: str | Path | N
     keep = np.isin(routes, list(route_labels))
     if not keep.any():
         raise ValueError(f"{directory}: no recorded frame belongs to a route in {labels_path}")
-    label = np.asarray([route_labels[r] for r in routes[keep]], dtype=np.float32)
-    return TrainingData(table.hidden[keep], label, routes[keep])
+    defaults = LabelConfig()
+    threshold = defaults.cleaning_threshold if cleaning_threshold is None else cleaning_threshold
+    alpha = defaults.cleaning_alpha if cleaning_alpha is None else cleaning_alpha
+    seeds, modes = np.asarray(table.columns["seed"]), np.asarray(table.columns["mode"]).astype(str)
+    frames = np.asarray(table.columns["frame"])
+    kept: list[np.ndarray] = []
+    for group in sorted({(int(s), m, r) for s, m, r in zip(seeds[keep], modes[keep], routes[keep])}):
+        rows = np.flatnonzero(keep & (seeds == group[0]) & (modes == group[1]) & (routes == group[2]))
+        rows = rows[np.argsort(frames[rows], kind="stable")]
+        kept.append(rows[clean_redundant(table.hidden[rows], threshold, alpha)])
+    rows = np.sort(np.concatenate(kept))
+    label = np.asarray([route_labels[r] for r in routes[rows]], dtype=np.float32)
+    return TrainingData(table.hidden[rows], label, routes[rows])
 
 
 def load_manifest_dataset(manifest: str | Path, *, tau: float = 0.10) -> TrainingData:

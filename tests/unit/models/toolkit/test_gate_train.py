@@ -47,6 +47,36 @@ def test_split_is_route_disjoint_and_stratified():
     assert split_routes(data.route_id, data.label, 0.0, seed=0)[1] == []
 
 
+def test_small_split_keeps_both_classes_in_training():
+    # 1 positive and 5 negative routes: the positive one stays in training, 1 of 5 negatives is held out
+    route = np.repeat([f"r{i}" for i in range(6)], 3)
+    label = np.repeat([1.0, 0, 0, 0, 0, 0], 3).astype(np.float32)
+    train, val = split_routes(route, label, 0.2, seed=0)
+    assert "r0" in train and len(val) == 1 and val[0] != "r0"
+    with pytest.raises(ValueError, match="1 positive and 1 negative routes.*--val-fraction 0"):
+        split_routes(np.array(["a", "b"]), np.array([1.0, 0.0], np.float32), 0.5, seed=0)
+
+
+def test_release_recipe_is_the_default():
+    config = TrainConfig()
+    assert config.val_fraction == 0.0 and config.epochs == 100 and config.batch_size == 512
+    data = clusters(n_routes=6, frames=4)
+    result, threshold = train_gate(data, TrainConfig(epochs=2, batch_size=8), progress=False)
+    assert threshold == 0.66 and result.val_routes == [] and result.val_metrics is None
+    assert len(result.train_routes) == 6 and result.train_metrics["n"] == 24  # every frame trained on
+    assert len(result.losses) == 2  # the last epoch's model, no selection
+
+
+def test_single_class_training_data_is_refused():
+    data = clusters(n_routes=4, frames=3)
+    ones = TrainingData(data.hidden, np.ones_like(data.label), data.route_id)
+    with pytest.raises(ValueError, match=r"training data: all 12 frames are labelled 1 \(language helps\)"):
+        train_gate(ones, TrainConfig(epochs=1), progress=False)
+    zeros = TrainingData(data.hidden, np.zeros_like(data.label), data.route_id)
+    with pytest.raises(ValueError, match="labelled 0"):
+        train_gate(zeros, TrainConfig(epochs=1), progress=False)
+
+
 @pytest.fixture(scope="module")
 def trained():
     return train_gate(clusters(), FAST, progress=False)
@@ -87,14 +117,36 @@ def test_threshold_chosen_on_validation(trained):
 def test_features_directory_with_route_labels(tmp_path):
     data = clusters(n_routes=6, frames=5)
     with FeatureRecorder(tmp_path, shard_rows=16) as recorder:
-        for h, r in zip(data.hidden, data.route_id):
-            recorder.write(h, {"route_id": str(r)})
+        for i, (h, r) in enumerate(zip(data.hidden, data.route_id)):
+            recorder.write(h, {"route_id": str(r), "frame": i % 5})
     labels = {f"route_{r:03d}": r % 2 for r in range(5)}  # route_005 unlabelled: left out
     (tmp_path / "labels.json").write_text(json.dumps(labels))
     loaded = load_features_with_labels(tmp_path)
-    assert len(loaded.label) == 25 and "route_005" not in set(loaded.route_id)
+    assert len(loaded.label) == 25 and "route_005" not in set(loaded.route_id)  # random frames: nothing redundant
     np.testing.assert_array_equal(loaded.hidden, data.hidden[:25])
     np.testing.assert_array_equal(loaded.label, data.label[:25])
+
+
+def test_features_directory_is_cleaned_like_the_manifest_path(tmp_path):
+    """9 identical frames of one route and seed form one segment: max(2, ⌈9^0.5⌉) = 3 kept (frames 0, 4, 8), as
+    labels.clean_redundant keeps them; another seed's frames are a segment of their own."""
+    from bluevla.models.toolkit.labels import clean_redundant
+
+    rng = np.random.default_rng(1)
+    still, other = rng.standard_normal(D).astype(np.float32), rng.standard_normal(D).astype(np.float32)
+    with FeatureRecorder(tmp_path) as recorder:
+        for frame in reversed(range(9)):  # written out of order: cleaning follows the frame column
+            recorder.write(still, {"route_id": "a", "seed": 0, "mode": "direct", "frame": frame})
+        for frame in range(4):
+            recorder.write(other, {"route_id": "a", "seed": 1, "mode": "direct", "frame": frame})
+            recorder.write(rng.standard_normal(D).astype(np.float32),
+                           {"route_id": "b", "seed": 0, "mode": "direct", "frame": frame})
+    (tmp_path / "labels.json").write_text(json.dumps({"a": 1, "b": 0}))
+    loaded = load_features_with_labels(tmp_path)
+    assert len(clean_redundant(np.stack([still] * 9))) == 3
+    assert (loaded.route_id == "a").sum() == 3 + 2 and (loaded.route_id == "b").sum() == 4
+    kept_all = load_features_with_labels(tmp_path, cleaning_threshold=1.5)  # no pair that similar: all kept
+    assert len(kept_all.label) == 9 + 4 + 4
 
 
 def test_train_cli_writes_checked_gate_and_report(tmp_path):
@@ -120,6 +172,10 @@ def test_train_cli_writes_checked_gate_and_report(tmp_path):
     )
     np.savez(tmp_path / "bad.npz", hidden=data.hidden)
     assert main(["gate", "train", "--features", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "x.onnx")]) == 2
+    np.savez(tmp_path / "ones.npz", hidden=data.hidden, label=np.ones_like(data.label), route_id=data.route_id)
+    assert main(["gate", "train", "--features", str(tmp_path / "ones.npz"), "--out", str(tmp_path / "y.onnx"),
+                 "--no-progress"]) == 2
+    assert not (tmp_path / "y.onnx").exists()
 
 
 def test_train_cli_from_outcome_manifest(tmp_path):
