@@ -325,7 +325,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--routes: file not found: {path}")
     if not args.out.parent.is_dir():
         parser.error(f"--out: folder does not exist: {args.out.parent}")
-    data = route_junctions(args.routes, host=args.host, port=args.port)
+    try:
+        data = route_junctions(args.routes, host=args.host, port=args.port)
+    except ImportError as exc:
+        parser.error(f"junctions needs CARLA's Python API (carla, and its agents package) on PYTHONPATH: {exc}")
     args.out.write_text(json.dumps(data, indent=1) + "\n")
     print(f"wrote {args.out} ({len(data['routes'])} routes)")
     return 0

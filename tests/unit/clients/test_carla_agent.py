@@ -274,6 +274,13 @@ def test_junctions_command_checks_its_paths_before_carla(tmp_path, capsys):
     with pytest.raises(SystemExit):
         carla_agent.main(["junctions", "--routes", str(tmp_path / "absent.xml"), "--out", str(tmp_path / "j.json")])
     assert "--routes: file not found" in capsys.readouterr().err
+    if importlib.util.find_spec("carla") is None:
+        xml = tmp_path / "r.xml"
+        xml.write_text('<routes><route id="1" town="Town01"><waypoints><position x="0" y="0" z="0"/>'
+                       '<position x="1" y="0" z="0"/></waypoints></route></routes>')
+        with pytest.raises(SystemExit):
+            carla_agent.main(["junctions", "--routes", str(xml), "--out", str(tmp_path / "j.json")])
+        assert "needs CARLA's Python API" in capsys.readouterr().err
 
 
 def test_released_routes_have_positions(shared_data):
