@@ -111,9 +111,15 @@ def route_from_pieces(pieces: Sequence[LanePiece], spacing: float = SAMPLE_SPACI
         if chunks:
             gap = float(np.linalg.norm(pts[0] - chunks[-1][-1]))
             if _is_lane_change(piece, chunks[-1][-1]):
+                # the diagonal may reach back past the start of a short previous piece (a lane change just after
+                # an edge join): cut across pieces, keeping the route's first point
                 cut = int(np.ceil(LANE_CHANGE_M_PER_M * gap / spacing))
-                prev = chunks[-1]
-                chunks[-1] = prev[: max(len(prev) - cut, 1)]
+                while cut > 0 and (len(chunks) > 1 or len(chunks[0]) > 1):
+                    take = min(cut, len(chunks[-1]) - (1 if len(chunks) == 1 else 0))
+                    chunks[-1] = chunks[-1][: len(chunks[-1]) - take]
+                    cut -= take
+                    if len(chunks[-1]) == 0:
+                        chunks.pop()
             elif gap <= 0.5:
                 pts = pts[1:]  # the shared end point
         chunks.append(pts)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from bluevla.clients.sim.route import LanePiece, Route, route_from_pieces, truncated
+from bluevla.clients.sim.route import LANE_CHANGE_M_PER_M, LanePiece, Route, route_from_pieces, truncated
 
 POLICY_HZ = 5  # decisions per simulated second (SimLingo runs 20 Hz; each decision here costs a model call)
 SIMULATION_HZ = 15  # highway-env's default physics rate
@@ -107,6 +107,8 @@ def _ego_start(env: Any) -> tuple[tuple[str, str], int, float]:
 
 HIGHWAY_ROUTE_M = 300.0
 EXIT_LANE_M = 60.0  # metres of the exit ramp the route includes
+EXIT_LEAD_M = 20.0  # metres in the start lane before the exit route's first lane change begins
+EXIT_TAIL_M = 20.0  # metres in the exit lane before the ramp
 INTERSECTION_EXIT_M = 25.0  # highway-env's "arrived" distance on the outgoing lane
 ROUNDABOUT_EXIT_M = 30.0
 MERGE_GOAL_X = 365.0  # merge-v0 ends the episode at x > 370
@@ -119,11 +121,49 @@ def _plan_highway(env: Any, episode: int) -> RoutePlan:
     return RoutePlan(route_from_pieces(pieces), "HighwayCruise", 25.0)
 
 
+def spread_lane_changes(network: Any, edges: list[tuple[str, str]], first_lane: int, last_lane: int, start: float,
+                        lead_m: float, tail_m: float) -> list[LanePiece]:
+    """Lane pieces over consecutive straight edges of one road whose lane k continues lane k (a motorway), from
+    `start` m on the first edge's `first_lane` to the end of the last edge's `last_lane`, changing one lane at a
+    time: the lane changes end at evenly spaced points from `lead_m` + one change past the start to `tail_m` before
+    the end (each a LANE_CHANGE_M_PER_M diagonal of route.py), never before the edge where the new lane begins."""
+    lane_width = float(np.linalg.norm(network.get_lane((*edges[0], 0)).position(0.0, 0.0)
+                                      - network.get_lane((*edges[0], min(1, len(_lanes(network, edges[0])) - 1)))
+                                      .position(0.0, 0.0))) or 4.0
+    change_m = LANE_CHANGE_M_PER_M * lane_width
+    bounds = np.concatenate([[0.0], np.cumsum([network.get_lane((*e, 0)).length for e in edges])])  # (E + 1,)
+    step = 1 if last_lane >= first_lane else -1
+    targets = list(range(first_lane + step, last_lane + step, step))  # the lane each change goes to
+    ends = np.linspace(start + lead_m + change_m, bounds[-1] - tail_m, len(targets)) if targets else np.zeros(0)
+    previous = start + lead_m
+    for k, lane_id in enumerate(targets):  # a change ends no earlier than its lane exists one change long
+        first_edge = next(i for i, e in enumerate(edges) if lane_id < len(_lanes(network, e)))
+        ends[k] = max(ends[k], bounds[first_edge] + change_m, previous + change_m)
+        previous = ends[k]
+    if len(ends) and ends[-1] > bounds[-1] + 1e-6:
+        raise ValueError(f"route: {len(ends)} lane changes do not fit between {start:.0f} m and {bounds[-1]:.0f} m")
+    pieces, lane_id, k = [], first_lane, 0
+    for i, edge in enumerate(edges):
+        pos = max(start, bounds[i])
+        while k < len(ends) and ends[k] <= bounds[i + 1]:
+            pieces.append(LanePiece(network.get_lane((*edge, lane_id)), pos - bounds[i], ends[k] - bounds[i], edge))
+            lane_id, pos, k = targets[k], ends[k], k + 1
+        pieces.append(LanePiece(network.get_lane((*edge, lane_id)), pos - bounds[i], bounds[i + 1] - bounds[i], edge))
+    return pieces
+
+
 def _plan_exit(env: Any, episode: int) -> RoutePlan:
+    """The motorway to the exit lane one lane at a time, lane changes evenly spread from the start to the ramp (so
+    each can wait for a gap), then EXIT_LANE_M of the ramp."""
     edge, lane_id, s = _ego_start(env)
     network = env.road.network
     edges = [edge] + _path_edges(network, edge[1], "exit")
-    return RoutePlan(route_from_pieces(pieces_along(network, edges, lane_id, s, EXIT_LANE_M)), "HighwayExit", 20.0)
+    ramp_lane = network.get_lane((*edges[-1], 0))
+    ends = [lane.position(lane.length, 0.0) for lane in _lanes(network, edges[-2])]
+    exit_lane = int(np.argmin([np.linalg.norm(e - ramp_lane.position(0.0, 0.0)) for e in ends]))  # meets the ramp
+    pieces = spread_lane_changes(network, edges[:-1], lane_id, exit_lane, s, EXIT_LEAD_M, EXIT_TAIL_M)
+    ramp = LanePiece(ramp_lane, 0.0, EXIT_LANE_M, edges[-1])
+    return RoutePlan(route_from_pieces([*pieces, ramp]), "HighwayExit", 20.0)
 
 
 # Scenario types take Bench2Drive's names where the highway-env scene is that scenario (so `analyze results`
@@ -185,7 +225,9 @@ SCENARIOS: dict[str, Scenario] = {
                  {"lanes_count": 4, "vehicles_count": 30},
                  episode_config=lambda e: {"initial_lane_id": e % 4}, plan=_plan_highway),
         Scenario("exit", "exit-v0", "motorway exit: cross to the rightmost lane and take the ramp",
-                 {"vehicles_count": 20}, plan=_plan_exit),
+                 # traffic sees vehicles across the motorway's edge joins (x = 400 m, 500 m): highway-env's own
+                 # default is blind there, and rear-ends a car a few metres past a join at full speed
+                 {"vehicles_count": 20, "neighbour_vehicles_connected_lanes": True}, plan=_plan_exit),
         Scenario("intersection", "intersection-v0", "unsignalised crossing; episode picks left / straight / right",
                  {"offroad_terminal": False},
                  episode_config=lambda e: {"destination": _intersection_destination(e)}, plan=_plan_intersection),

@@ -99,3 +99,17 @@ def test_truncated_cuts_a_route_to_the_exact_length():
     assert cut.edges == route.edges
     with pytest.raises(ValueError, match="cannot cut"):
         truncated(route, 12.0)
+
+
+def test_lane_change_just_after_a_join_cuts_back_across_the_short_piece():
+    # lane a (edge 1) continues into a2 (edge 2); the route changes to b, beside a2, 10 m after the join: the 24 m
+    # diagonal starts 14 m before the join, on lane a, instead of jumping sideways within a2's 10 m
+    lane_a, lane_a2 = StraightLane((0, 0), (100, 0)), StraightLane((100, 0), (200, 0))
+    lane_b = StraightLane((100, 4), (200, 4))
+    route = route_from_pieces([LanePiece(lane_a, 0, 100, ("1", "2")), LanePiece(lane_a2, 0, 10, ("2", "3")),
+                               LanePiece(lane_b, 10, 100, ("2", "3"))])
+    assert np.linalg.norm(np.diff(route.points, axis=0), axis=1).max() < 1.2
+    lateral_at = lambda x: float(np.interp(x, route.points[:, 0], route.points[:, 1]))  # noqa: E731
+    assert lateral_at(85.0) == pytest.approx(0.0, abs=1e-6)
+    assert lateral_at(98.0) == pytest.approx(4 * 12 / 24, abs=0.05)  # 6 m along per m across, from x = 86
+    assert lateral_at(111.0) == pytest.approx(4.0, abs=0.05)
