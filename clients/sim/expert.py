@@ -13,6 +13,11 @@ The expert's targets:
   the ego's corridor (within `corridor_m` of the route line), or a vehicle whose predicted path (constant speed along
   its own lane route) would meet the ego's if the ego went on (conflicts.py) — crossing traffic at junctions and
   roundabouts, cars beside a lane change — and a curve speed limit, so the rollout brakes in time for bends.
+- lane changes (the exit route's, along parallel lanes): while a car in the lane the route changes to is beside
+  the ego or closing in, it holds its lane (also on the last metres of a road edge whose lane goes straight on:
+  only a lane that really ends forces the change) and stops, if it must, where the remaining changes still fit
+  before its lane ends for the route; once the route has gone on without it, it changes one lane at a time, on a
+  diagonal from where it is, never straight at a route two lanes over.
 
 Numpy only: it reads highway-env objects (positions, headings, speeds, lanes) and imports nothing of highway-env.
 """
@@ -26,7 +31,7 @@ import numpy as np
 
 from bluevla.clients.geometry import world_to_ego
 from bluevla.clients.sim.conflicts import Obstacle, find_obstacles
-from bluevla.clients.sim.route import LanePiece, Route, route_from_pieces
+from bluevla.clients.sim.route import LANE_CHANGE_M_PER_M, LanePiece, Route, route_from_pieces
 
 ROUTE_POINTS = 20  # SimLingo's path: 20 points ...
 ROUTE_SPACING_M = 1.0  # ... about 1 m apart
@@ -35,6 +40,11 @@ SPEED_DT_S = 0.25  # ... at 0.25 s steps
 ROLLOUT_SUBSTEPS = 5  # IDM integration steps per 0.25 s
 LANE_CHANGE_PREVIEW_M = 25.0  # route metres ahead in which a lane change waits for a gap
 LET_PASS_M_S = 3.0  # while waiting for a gap, the ego drives this much slower than the vehicle in the way
+LANE_END_STOP_M = 5.0  # a waiting lane change stops this far before the last point its remaining changes fit from
+STRAIGHT_RAD = 0.02  # heading change along a lane below which it is straight
+PATH_AHEAD_M = 80.0  # metres of the ego's own lane (held, or one lane over) the expert plans along
+LANE_END = "end of the lane"  # the name of that stop, as an obstacle
+PATH_BEHIND_M = 30.0  # ... and behind the ego (so traffic behind it projects behind it)
 
 
 @dataclass(frozen=True)
@@ -121,29 +131,39 @@ class Expert(_RouteDriver):
         route, station, limit = self.route, self.station, self._curve_limit
         cruise = self.reference_speed
         held, blocker_speed = self.held_lane(v)
+        waits: list[Obstacle] = []
         if held is not None:  # the route's lane change is not safe yet: follow the ego's lane for this decision
             route, station, limit = held, held.project(xy, near=0.0)[0], curve_speed_limit(held, c.lateral_accel)
             cruise = min(cruise, max(blocker_speed - LET_PASS_M_S, 0.0))  # drop behind it to open the gap
+            last = self._last_change_point()
+            if last is not None:  # wait there rather than be carried past the point of no return
+                waits.append(Obstacle(max(last - 0.5 * c.vehicle_length_m, 0.0), 0.0, "leader", LANE_END))
+        else:
+            over = self._one_lane_over()
+            if over is not None:  # behind the route by a lane or more: change one lane, from where the ego is
+                route, station = over, PATH_BEHIND_M
+                limit = curve_speed_limit(over, c.lateral_accel)
         go = free_speed(route, limit, station + 10.0, cruise, c)
-        obstacles = find_obstacles(self.env, route, station, v, go, c)
+        obstacles = find_obstacles(self.env, route, station, v, go, c) + waits
         distances, why = self.rollout(v, cruise, obstacles, route, station, limit)
         along = ROUTE_SPACING_M * np.arange(1, ROUTE_POINTS + 1)
         path = world_to_ego(np.stack([route.point_at(station + d) for d in along]), xy, heading)  # (20, 2)
         wps = world_to_ego(np.stack([route.point_at(station + d) for d in distances]), xy, heading)  # (10, 2)
         text = commentary(why, v, obstacles)
-        if held is not None and why != "obstacle":
+        if held is not None and (why != "obstacle" or min(obstacles, key=lambda o: o.gap_m).name == LANE_END):
             text = f"Waiting for a gap to change lanes at {v:.0f} m/s."
         return reply(path, wps, text, obs.get("mode", "direct"))
 
     def held_lane(self, v: float) -> tuple[Route | None, float]:
-        """The ego's own lane ahead as a route, while the route changes lanes within LANE_CHANGE_PREVIEW_M and a
-        vehicle in the lane it changes to is beside the ego or closing in (the gap too small for the speed
-        difference), and that vehicle's speed (m/s); (None, inf) when the lane change may go on, or there is none."""
+        """The ego's own lane as a route (from behind the ego on straight lanes), while the route changes lanes
+        within LANE_CHANGE_PREVIEW_M and a vehicle in the lane it changes to is beside the ego or closing in (the
+        gap too small for the speed difference), and that vehicle's speed (m/s); (None, inf) when the lane change
+        may go on, or there is none."""
         ego = self.env.vehicle
         lane = ego.lane
         s_e, _ = lane.local_coordinates(ego.position)
-        if lane.length - s_e < LANE_CHANGE_PREVIEW_M:  # the lane ends: the change cannot wait
-            return None, np.inf
+        if lane.length - s_e < LANE_CHANGE_PREVIEW_M and self._straight_on(ego.lane_index) is None:
+            return None, np.inf  # the lane ends (it does not go straight on along the route): the change cannot wait
         offsets = np.array([lane.local_coordinates(self.route.point_at(self.station + d))[1]
                             for d in np.linspace(3.0, LANE_CHANGE_PREVIEW_M, 6)])  # m beside the ego's lane
         side = float(offsets[np.argmax(np.abs(offsets))])
@@ -159,9 +179,94 @@ class Expert(_RouteDriver):
             rear = self.config.vehicle_length_m + 3.0 + 2.5 * max(closing, 0.0)
             front = self.config.vehicle_length_m + 3.0 + 2.5 * max(-closing, 0.0)
             if -rear < s_o - s_e < front:
-                piece = LanePiece(lane, float(s_e), float(min(s_e + 80.0, lane.length)), tuple(ego.lane_index[:2]))
-                return route_from_pieces([piece]), float(other.speed)
+                return self._own_lane(float(s_e)), float(other.speed)
         return None, np.inf
+
+    # -- lane changes along parallel lanes (the exit route's): one lane at a time, never carried past the last
+    # point from which the remaining ones still fit
+
+    def _straight_on(self, lane_index: tuple) -> tuple | None:
+        """The lane index that continues lane `lane_index` straight ahead on one of the route's edges (starting at
+        its end, with its heading, itself straight), or None: the lane ends for the route there."""
+        network = self.env.road.network
+        lane = network.get_lane(lane_index)
+        end, heading = lane.position(lane.length, 0.0), lane.heading_at(lane.length)
+        for to, lanes in network.graph.get(lane_index[1], {}).items():
+            if (lane_index[1], to) not in self.route.edges:
+                continue
+            for i, nxt in enumerate(lanes):
+                if (np.linalg.norm(nxt.position(0.0, 0.0) - end) < 1.0
+                        and abs(_wrap(nxt.heading_at(0.0) - heading)) < STRAIGHT_RAD
+                        and abs(_wrap(nxt.heading_at(nxt.length) - heading)) < STRAIGHT_RAD):
+                    return (lane_index[1], to, i)
+        return None
+
+    def _straight_ahead(self) -> tuple[Any, float, float] | None:
+        """(lane, s, l) of the ego when its lane runs straight for PATH_AHEAD_M (continuing straight on route edges),
+        so positions beside it can be read in its coordinates; None on curves and before junctions."""
+        ego = self.env.vehicle
+        lane = ego.lane
+        s_e, l_e = lane.local_coordinates(ego.position)
+        if abs(_wrap(lane.heading_at(lane.length) - lane.heading_at(s_e))) > STRAIGHT_RAD:
+            return None
+        if lane.length - s_e < PATH_AHEAD_M and self._straight_on(ego.lane_index) is None:
+            return None
+        return lane, float(s_e), float(l_e)
+
+    def _own_lane(self, s_e: float) -> Route:
+        """The ego's lane around `s_e` as a route: PATH_AHEAD_M ahead where it goes straight on (else to its end),
+        from PATH_BEHIND_M behind (straight lanes; else from `s_e`), so that traffic behind the ego projects behind
+        it (find_obstacles would otherwise clamp it onto the route's first point and follow it as a leader)."""
+        ego = self.env.vehicle
+        lane = ego.lane
+        straight = self._straight_ahead() is not None
+        start = s_e - PATH_BEHIND_M if straight else s_e
+        end = s_e + PATH_AHEAD_M if straight else min(s_e + PATH_AHEAD_M, lane.length)
+        return route_from_pieces([LanePiece(lane, float(start), float(end), tuple(ego.lane_index[:2]))])
+
+    def _one_lane_over(self) -> Route | None:
+        """When the ego is a metre or more off the route beside a straight lane (it waited for a gap and the route
+        went on): a path from where the ego is into the adjacent lane towards the route, a LANE_CHANGE_M_PER_M
+        diagonal, then along the route where it lies within that lane, else along that lane. None otherwise."""
+        here = self._straight_ahead()
+        if here is None:
+            return None
+        lane, s_e, l_e = here
+        width = _lane_width(lane, s_e)
+        along = np.arange(-PATH_BEHIND_M, PATH_AHEAD_M + 1e-9, 1.0)  # (k,) metres from the ego, behind it too
+        beside = np.array([lane.local_coordinates(self.route.point_at(self.station + d))[1] for d in along])
+        now = int(PATH_BEHIND_M)  # index of the ego's own station
+        if abs(beside[now] - l_e) < 1.0:
+            return None
+        target = np.clip(beside, -width, width)  # the route, as far as it lies within one lane of the ego's
+        span = max(LANE_CHANGE_M_PER_M * abs(float(target[min(now + 30, len(target) - 1)]) - l_e), 6.0)
+        lateral = l_e + (target - l_e) * np.clip(along / span, 0.0, 1.0)
+        points = np.array([lane.position(s_e + d, float(y)) for d, y in zip(along, lateral)])
+        stations = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+        return Route(points=points, stations=stations, edges=self.route.edges)
+
+    def _last_change_point(self) -> float | None:
+        """Metres ahead of the ego (along its lane) of the last point from which the route's remaining lane changes
+        still fit before the ego's lane ends for the route (LANE_CHANGE_M_PER_M diagonals, LANE_END_STOP_M before);
+        None when the lane does not end within reach or the route is in it there."""
+        ego = self.env.vehicle
+        network = self.env.road.network
+        index, lane = ego.lane_index, ego.lane
+        remaining = lane.length - lane.local_coordinates(ego.position)[0]
+        while remaining < 2.0 * PATH_AHEAD_M:
+            nxt = self._straight_on(index)
+            if nxt is None:
+                break
+            index, lane = nxt, network.get_lane(nxt)
+            remaining += lane.length
+        else:
+            return None
+        end = lane.position(lane.length, 0.0)
+        _, off = self.route.project(end, near=self.station, window=(-10.0, remaining + 60.0))
+        changes = round(off / _lane_width(lane, lane.length))
+        if changes == 0:
+            return None
+        return float(remaining - changes * LANE_CHANGE_M_PER_M * _lane_width(lane, lane.length) - LANE_END_STOP_M)
 
     def rollout(self, v: float, cruise: float, obstacles: list[Obstacle], route: Route, station: float,
                 limit: np.ndarray) -> tuple[np.ndarray, str]:
@@ -191,6 +296,15 @@ class Expert(_RouteDriver):
             if (step + 1) % ROLLOUT_SUBSTEPS == 0:
                 out.append(s)
         return np.asarray(out), why or "cruise"
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _lane_width(lane: Any, s: float) -> float:
+    width = getattr(lane, "width_at", None)
+    return float(width(s)) if width is not None else 4.0
 
 
 def free_speed(route: Route, limit: np.ndarray, station: float, cruise: float, c: ExpertConfig) -> float:

@@ -110,3 +110,49 @@ def test_sim_cli_runs_the_expert_without_a_server_and_writes_the_service_runs_fi
     assert "expert:" in capsys.readouterr().out
     assert main(["sim", "--policy", "lane-keeper", "--record", "--out", str(tmp_path / "x")]) == 2
     assert "--record" in capsys.readouterr().err
+
+
+def _put(u, vehicle, lane_index, x, speed):
+    """Move `vehicle` onto lane `lane_index` at world x = `x` (the exit motorway runs along +x), at `speed` m/s."""
+    lane = u.road.network.get_lane(lane_index)
+    s = x - float(lane.position(0.0, 0.0)[0])
+    vehicle.position, vehicle.heading, vehicle.speed = lane.position(s, 0.0), lane.heading_at(s), speed
+    vehicle.lane_index, vehicle.lane = lane_index, lane
+    vehicle.target_lane_index, vehicle.target_speed = lane_index, speed
+
+
+def _exit_expert_at(lane_id, x, speed, vehicles_count=0):
+    expert = Expert()
+    env, u = _started(expert, "exit", vehicles_count=vehicles_count)
+    _put(u, u.vehicle, ("0", "1", lane_id), x, speed)
+    expert.station = expert.route.project(u.vehicle.position, near=x - float(expert.route.points[0, 0]))[0]
+    return expert, env, u
+
+
+def test_expert_behind_the_exit_route_changes_one_lane_at_a_time():
+    # at x = 330 m the route is three lanes to the right (lane 3); the expert's path goes into lane 1 only
+    expert, env, u = _exit_expert_at(0, 330.0, 12.0)
+    try:
+        reply = expert.infer({})
+    finally:
+        env.close()
+    right = -reply["route"][:, 1]  # ego frame: y left
+    assert 3.0 < right[-1] <= 4.0 + 1e-3  # 20 m ahead: on the way into the next lane, not further
+    assert np.all(np.diff(right) >= -1e-6) and right[0] < 0.5  # a gentle diagonal from where the ego is
+
+
+def test_expert_waits_for_a_gap_at_the_motorway_join_and_not_for_the_car_behind():
+    # lane 4 at x = 385 m, 15 m before the edge join, the route's change into lane 5 ahead and a car beside in
+    # lane 5: the expert waits (it used to go, the lane "ending" with its road edge); a car closing in behind it
+    # in its own lane is not a leader to brake for
+    expert, env, u = _exit_expert_at(4, 385.0, 12.0, vehicles_count=2)
+    try:
+        beside, behind = (v for v in u.road.vehicles if v is not u.vehicle)
+        _put(u, beside, ("0", "1", 5), 386.0, 12.0)
+        _put(u, behind, ("0", "1", 4), 365.0, 14.0)
+        reply = expert.infer({})
+    finally:
+        env.close()
+    assert reply["text"].startswith("Waiting for a gap")
+    assert np.abs(reply["route"][:, 1]).max() < 0.1  # holds its lane
+    assert desired_speed(reply["speed_wps"]) > 8.0  # drops behind the car beside, no emergency stop
