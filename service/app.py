@@ -3,6 +3,7 @@ on its own thread, so the server answers /healthz (200) and /readyz (503) while 
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Callable
 from contextlib import asynccontextmanager
@@ -26,10 +27,18 @@ class ServiceState:
         self.settings = settings
         self.metrics = metrics
         self.worker: InferenceWorker | None = None
+        self.draining = asyncio.Event()  # set when a drain begins: WebSocket sessions close after their last reply
+        self.ws_sessions = 0  # open WebSocket sessions; a drain waits for them to close
 
     @property
     def ready(self) -> bool:
-        return self.worker is not None and self.worker.ready.is_set()
+        """Ready to take frames: loaded, warmed up, and not draining (so a balancer stops sending)."""
+        return self.worker is not None and self.worker.ready.is_set() and not self.draining.is_set()
+
+    def begin_drain(self) -> None:
+        if self.worker is not None:
+            self.worker.stop_admitting()
+        self.draining.set()
 
     def metadata(self) -> ServerMetadata:
         """openpi's on-connect metadata dict; also the core of /v1/info. Only valid once ready."""
@@ -96,8 +105,7 @@ def create_app(
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s", request.url.path)
         metrics.error("internal")
-        return JSONResponse(error_to_wire("internal", f"internal error: {type(exc).__name__}", status=500),
-                            status_code=500)
+        return JSONResponse(error_to_wire("internal", "internal error", status=500), status_code=500)
 
     from bluevla.service import routes_act, routes_ops, routes_ws
 

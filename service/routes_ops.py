@@ -23,6 +23,9 @@ async def readyz(request: Request) -> JSONResponse:
     state = request.app.state.service
     if state.ready:
         return JSONResponse({"status": "ready"})
+    if state.draining.is_set():
+        return JSONResponse({"status": "draining"}, status_code=503,
+                            headers={"Retry-After": str(state.settings.retry_after_s)})
     worker = state.worker
     failure = worker.failure if worker is not None else None
     body = {"status": "failed", "reason": f"{type(failure).__name__}: {failure}"} if failure else {

@@ -22,6 +22,7 @@ from bluevla.service.worker import Job
 router = APIRouter()
 log = logging.getLogger("bluevla.ws")
 _READY_POLL_S = 0.05
+GOING_AWAY = 1001  # RFC 6455: the server is going down; the client should reconnect elsewhere or later
 
 
 async def _send_error(ws: WebSocket, state: Any, exc: BaseException, rid: str, as_msgpack: bool) -> None:
@@ -39,18 +40,36 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
     state = ws.app.state.service
     await ws.accept()
     while not state.ready:  # a client may connect while the model loads: it waits for the metadata
+        if state.draining.is_set():
+            await ws.close(code=GOING_AWAY, reason="server shutting down")
+            return
         if state.worker is None or state.worker.failure is not None:
             await ws.close(code=1011, reason="the policy failed to load")
             return
         await asyncio.sleep(_READY_POLL_S)
+    state.ws_sessions += 1  # a drain waits for this session's last reply and close
+    try:
+        await _session(ws, state, as_msgpack=errors == "msgpack")
+    finally:
+        state.ws_sessions -= 1
+
+
+async def _session(ws: WebSocket, state: Any, *, as_msgpack: bool) -> None:
     await ws.send_bytes(packb(state.metadata().model_dump()))
-    as_msgpack = errors == "msgpack"
     loop = asyncio.get_running_loop()
-    pending: asyncio.Future | None = None  # a receive started while a frame ran (the client's next message)
+    pending: asyncio.Future | None = None  # the client's next message (its receive may start while a frame runs)
+    draining = asyncio.ensure_future(state.draining.wait())
     try:
         while True:
-            message = await (pending if pending is not None else ws.receive())
-            pending = None
+            if pending is None:
+                pending = asyncio.ensure_future(ws.receive())
+            # Idle, a drain closes the session at once; a message that already arrived is answered first (with
+            # a 503, as the worker admits nothing now) and the close comes on the next turn.
+            await asyncio.wait({pending, draining}, return_when=asyncio.FIRST_COMPLETED)
+            if not pending.done():
+                await ws.close(code=GOING_AWAY, reason="server shutting down")
+                return
+            message, pending = pending.result(), None
             if message["type"] == "websocket.disconnect":
                 return
             received, rid = time.monotonic(), uuid.uuid4().hex
@@ -64,6 +83,7 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
                 job = Job(to_frame(obs, rid), loop, request_id=rid, received=received)
                 state.worker.submit(job)
                 pending = asyncio.ensure_future(ws.receive())  # notices a disconnect while the frame runs
+                # a drain does not interrupt this wait: a frame the worker accepted is answered before the close
                 done, _ = await asyncio.wait({job.future, pending}, return_when=asyncio.FIRST_COMPLETED)
                 if pending in done and pending.result()["type"] == "websocket.disconnect" and not job.future.done():
                     job.cancel()
@@ -80,5 +100,6 @@ async def policy_socket(ws: WebSocket, errors: str = "text") -> None:
     except (RuntimeError, OSError) as exc:  # sending to a socket the client already closed
         log.debug("websocket closed while sending: %s", exc)
     finally:
+        draining.cancel()
         if pending is not None:
             pending.cancel()

@@ -27,6 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
                    help="request body / WebSocket message limit, larger gets 413 [8388608]")
     p.add_argument("--retry-after-s", dest="retry_after_s", type=int, help="Retry-After sent with 429/503 [1]")
+    p.add_argument("--drain-timeout-s", dest="drain_timeout_s", type=float,
+                   help="on SIGTERM, seconds for queued and running frames to finish before the rest get 503 [30]")
     p.add_argument("--record", type=Path, metavar="DIR", help="record gate features of served frames to DIR")
     p.add_argument("--record-mode", dest="record_mode", choices=("all", "opt-in"),
                    help="record every frame, or only observations with record: true [all]")
@@ -44,6 +46,7 @@ def serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from bluevla.service.app import create_app
+    from bluevla.service.drain import DrainingServer
     from bluevla.service.settings import settings_from_args
 
     try:
@@ -77,9 +80,11 @@ def serve(args: argparse.Namespace) -> int:
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level,
         ws_max_size=max(4 * settings.max_body_bytes, 16 * 1024 * 1024),  # larger frames get an in-band 413 first
-        timeout_graceful_shutdown=10,
+        # the drain has answered every accepted frame before uvicorn's own shutdown starts: what is left is
+        # writing the last responses out
+        timeout_graceful_shutdown=5,
     )
-    server = uvicorn.Server(config)
+    server = DrainingServer(config, app.state.service, settings.drain_timeout_s)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the product never reaches a model hub
     server.run()
     if failed:

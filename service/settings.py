@@ -29,6 +29,7 @@ class Settings(BaseSettings):
     queue_size: int = Field(8, ge=1)  # frames that may wait for the worker; more get 429 at once
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)  # request body / WebSocket message limit → 413
     retry_after_s: int = Field(1, ge=0)  # Retry-After seconds sent with 429 and 503
+    drain_timeout_s: float = Field(30.0, ge=0)  # on SIGTERM: time for queued and running frames to finish
     log_level: str = "info"
 
     # metrics windows

@@ -4,6 +4,7 @@ server_timing, exception → counted error (status, body, headers). The routes o
 from __future__ import annotations
 
 import asyncio
+import logging
 import re
 import time
 import uuid
@@ -21,8 +22,9 @@ from bluevla.clients.protocol import (
     unpackb,
 )
 from bluevla.models.types import Cancelled, Decision, EgoState, Frame, FrameTags
-from bluevla.service.worker import Job, NotReady, QueueFull
+from bluevla.service.worker import Job, NotReady, QueueFull, ShuttingDown
 
+log = logging.getLogger("bluevla.transport")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 REJECTED_KINDS = ("body_too_large", "unsupported_media_type")  # counted as rejections, not errors
 
@@ -117,9 +119,12 @@ def describe_error(state: Any, exc: BaseException, rid: str | None) -> tuple[int
     if isinstance(exc, NotReady):
         metrics.reject("not_ready")
         return 503, error_to_wire("not_ready", str(exc), status=503, request_id=rid), {"Retry-After": retry}
+    if isinstance(exc, ShuttingDown):
+        metrics.reject("shutting_down")
+        return 503, error_to_wire("shutting_down", str(exc), status=503, request_id=rid), {"Retry-After": retry}
     if isinstance(exc, Cancelled):
         metrics.error("cancelled")
         return 503, error_to_wire("cancelled", "the frame was cancelled", status=503, request_id=rid), {}
     metrics.error("internal")
-    return 500, error_to_wire("internal", f"internal error: {type(exc).__name__}: {exc}", status=500,
-                              request_id=rid), {}
+    log.error("request %s failed", rid, exc_info=exc)  # the details go to the log, never to the client
+    return 500, error_to_wire("internal", "internal error", status=500, request_id=rid), {}

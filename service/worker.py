@@ -34,6 +34,11 @@ class NotReady(Exception):
     """The policy is not loaded and warmed up yet: answer 503."""
 
 
+class ShuttingDown(Exception):
+    """The server is draining: new frames are refused, and frames the drain timeout left unfinished are failed
+    with this (answer a JSON 503 with Retry-After, so a client moves to another replica)."""
+
+
 @dataclass
 class Job:
     """One frame in flight. `events` (streaming only) receives ("gate", p, language), ("token", piece) ... and
@@ -47,13 +52,17 @@ class Job:
     future: asyncio.Future = field(init=False)  # resolves to a Decision, or raises
     started: float | None = None  # monotonic seconds when the worker took it
     _cancel: threading.Event = field(default_factory=threading.Event)
+    cancel_error: BaseException | None = None  # what the client hears when the server (not the client) cancelled
 
     def __post_init__(self) -> None:
         self.future = self.loop.create_future()
         # a client that left never reads its future: mark the exception seen so asyncio does not warn
         self.future.add_done_callback(lambda f: f.cancelled() or f.exception())
 
-    def cancel(self) -> None:
+    def cancel(self, error: BaseException | None = None) -> None:
+        """Stop this job's work; `error` is the answer its client gets (None: the client left, nobody hears)."""
+        if error is not None and self.cancel_error is None:
+            self.cancel_error = error
         self._cancel.set()
 
     @property
@@ -112,6 +121,12 @@ class InferenceWorker:
         self.info: ModelInfo | None = None  # set once loaded and warmed up
         self.ready = threading.Event()
         self.failure: BaseException | None = None  # why loading or warm-up failed
+        self.admitting = True  # False once a drain began: submit refuses with ShuttingDown
+        self._running: Job | None = None  # the job the worker thread holds now
+        # frames submitted and not yet answered; a counter under a lock, because "queue empty and nothing
+        # running" read from another thread has a gap between the worker's get() and its taking the job
+        self._outstanding = 0
+        self._lock = threading.Lock()
 
     def start(self, load: Callable[[], Policy], on_failure: Callable[[BaseException], None] | None = None) -> None:
         def run() -> None:
@@ -133,25 +148,60 @@ class InferenceWorker:
         self._thread.start()
 
     def submit(self, job: Job) -> None:
+        if not self.admitting:
+            raise ShuttingDown("the server is shutting down and takes no new frames")
         if not self.ready.is_set():
             raise NotReady("the policy is still loading or warming up" if self.failure is None
                            else f"the policy failed to load: {self.failure}")
-        try:
-            self._queue.put_nowait(job)
-        except queue.Full:
-            raise QueueFull(f"{self._queue.maxsize} frames already waiting") from None
+        with self._lock:
+            try:
+                self._queue.put_nowait(job)
+            except queue.Full:
+                raise QueueFull(f"{self._queue.maxsize} frames already waiting") from None
+            self._outstanding += 1
         self.metrics.waiting.inc()
 
-    def stop(self, timeout: float = 30.0) -> None:
-        """Finish the frame in hand, drop the queued ones (their clients get an error), join the thread."""
+    def stop_admitting(self) -> None:
+        """The drain's first step: from now on submit raises ShuttingDown; queued and running frames go on."""
+        self.admitting = False
+
+    def idle(self) -> bool:
+        """Nothing queued and nothing running: a drain is complete."""
+        with self._lock:
+            return self._outstanding == 0
+
+    def _answered(self) -> None:
+        with self._lock:
+            self._outstanding -= 1
+
+    def fail_pending(self) -> int:
+        """The drain timed out: answer every queued frame with ShuttingDown and stop the running one (its client
+        gets ShuttingDown too, once the policy notices the cancel flag). Returns how many frames were failed."""
+        failed = self._fail_queued()
+        running = self._running
+        if running is not None:
+            running.cancel(ShuttingDown("the server shut down while this frame ran"))
+            failed += 1
+        return failed
+
+    def _fail_queued(self) -> int:
+        failed = 0
         while True:
             try:
                 job = self._queue.get_nowait()
             except queue.Empty:
-                break
+                return failed
             if job is not None:
                 self.metrics.waiting.dec()
-                job._resolve(error=RuntimeError("server shutting down"))
+                job._resolve(error=ShuttingDown("the server shut down before this frame could run"))
+                self._answered()
+                failed += 1
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Finish the frame in hand, fail the queued ones (their clients get a 503), join the thread. After a
+        drain nothing is left to fail; without one (tests, a failed start) this is the whole shutdown."""
+        self.admitting = False
+        self._fail_queued()
         if self._thread is not None and self._thread.is_alive():
             try:
                 self._queue.put(None, timeout=timeout)
@@ -168,16 +218,18 @@ class InferenceWorker:
             if job is None:
                 return
             self.metrics.waiting.dec()
-            if job.cancelled:  # its client left while it waited
-                job._resolve(error=Cancelled())
+            if job.cancelled:  # its client left while it waited (or the server cancelled it)
+                job._resolve(error=job.cancel_error or Cancelled())
+                self._answered()
                 continue
             job.started = time.monotonic()
+            self._running = job
             self.metrics.running.inc()
             decision, error = None, None
             try:
                 decision = self._infer(job)
             except Cancelled as exc:
-                error = exc
+                error = job.cancel_error or exc
             except ValueError as exc:
                 error = input_error(exc)
             except Exception as exc:  # one bad frame must not kill the worker
@@ -185,7 +237,9 @@ class InferenceWorker:
                 error = exc
             # not running any more before anyone hears the answer: a scrape right after a reply reads 0
             self.metrics.running.dec()
+            self._running = None
             job._resolve(decision, error=error) if error is None else job._resolve(error=error)
+            self._answered()
 
     def _infer(self, job: Job) -> Decision:
         assert self.policy is not None

@@ -190,8 +190,8 @@ def test_metrics_after_traffic_match_the_replies(server, http):
 def test_sigterm_stops_the_server_cleanly(server):
     _, _, proc = server
     proc.send_signal(signal.SIGTERM)
-    # uvicorn shuts down gracefully (lifespan exit: worker joined, recorder closed), then re-raises the signal
-    assert proc.wait(30) in (0, -signal.SIGTERM)
+    # an idle server drains at once, then uvicorn shuts down (lifespan exit: worker joined, recorder closed)
+    assert proc.wait(30) == 0
 
 
 def test_serve_refuses_a_missing_gate_file_with_one_line(tmp_path):
