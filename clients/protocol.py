@@ -33,6 +33,7 @@ CONTENT_TYPE_JSON = "application/json"
 CONTENT_TYPE_MSGPACK = "application/msgpack"
 MSGPACK_CONTENT_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 MAX_IMAGE_SIDE = 8192  # pixels; anything larger is refused before it reaches the model
+MAX_DEADLINE_MS = 3_600_000.0  # an hour: anything longer is not a deadline for a driving decision
 MAX_ABS_SPEED = 1000.0  # m/s; keeps the prompt's number formatting bounded
 _JPEG_MAGIC = b"\xff\xd8\xff"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -258,6 +259,8 @@ class Observation(BaseModel):
     seed: int | None = None
     ego: Ego | None = None
     record: bool = False  # per-frame opt-in to feature recording
+    # ms after the server receives the frame by which it must start, else 503 deadline_exceeded at once
+    deadline_ms: float | None = Field(None, gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)
 
 
 def _plain(value: Any) -> Any:

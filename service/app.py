@@ -35,6 +35,15 @@ class ServiceState:
         """Ready to take frames: loaded, warmed up, and not draining (so a balancer stops sending)."""
         return self.worker is not None and self.worker.ready.is_set() and not self.draining.is_set()
 
+    def retry_after(self) -> str:
+        """Retry-After for an overloaded server: the measured time the accepted backlog needs."""
+        from bluevla.service.backlog import retry_after_s
+
+        w = self.worker
+        if w is None:
+            return str(self.settings.retry_after_s)
+        return str(retry_after_s(w.backlog_s(), w.times.measured, self.settings.retry_after_s))
+
     def begin_drain(self) -> None:
         if self.worker is not None:
             self.worker.stop_admitting()

@@ -20,7 +20,9 @@ from bluevla.service.transport import (
     check_size,
     describe_error,
     parse_body,
+    parse_deadline_header,
     request_id,
+    start_deadline,
     to_frame,
     wait_for_job,
 )
@@ -69,12 +71,14 @@ async def act(request: Request) -> Response:
     rid = request_id(request.headers.get("x-request-id"))
     try:
         stream = _wants_stream(request)
+        header_deadline = parse_deadline_header(request.headers.get("x-deadline-ms"))
         binary = body_is_msgpack(request.headers.get("content-type"))
         body = await _read_body(request, state.settings.max_body_bytes)
         obs = parse_body(body, binary=binary, record_enabled=state.settings.record is not None)
         loop = asyncio.get_running_loop()
         job = Job(to_frame(obs, rid), loop, request_id=rid, received=received,
-                  events=asyncio.Queue() if stream else None)
+                  events=asyncio.Queue() if stream else None,
+                  deadline=start_deadline(received, state.settings, header_deadline, obs.deadline_ms))
         state.worker.submit(job)
         if stream:
             return await _stream(state, request, job)

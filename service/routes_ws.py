@@ -16,7 +16,14 @@ from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
 from bluevla.clients.protocol import ProtocolError, packb
-from bluevla.service.transport import build_reply, check_size, describe_error, parse_body, to_frame
+from bluevla.service.transport import (
+    build_reply,
+    check_size,
+    describe_error,
+    parse_body,
+    start_deadline,
+    to_frame,
+)
 from bluevla.service.worker import Job
 
 router = APIRouter()
@@ -80,7 +87,8 @@ async def _session(ws: WebSocket, state: Any, *, as_msgpack: bool) -> None:
                                                              "a binary frame", status=400)
                 check_size(len(data), state.settings.max_body_bytes)
                 obs = parse_body(data, binary=True, record_enabled=state.settings.record is not None)
-                job = Job(to_frame(obs, rid), loop, request_id=rid, received=received)
+                job = Job(to_frame(obs, rid), loop, request_id=rid, received=received,
+                          deadline=start_deadline(received, state.settings, obs.deadline_ms))
                 state.worker.submit(job)
                 pending = asyncio.ensure_future(ws.receive())  # notices a disconnect while the frame runs
                 # a drain does not interrupt this wait: a frame the worker accepted is answered before the close

@@ -27,6 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
                    help="request body / WebSocket message limit, larger gets 413 [8388608]")
     p.add_argument("--retry-after-s", dest="retry_after_s", type=int, help="Retry-After sent with 429/503 [1]")
+    p.add_argument("--max-queue-delay-ms", dest="max_queue_delay_ms", type=float,
+                   help="refuse a frame that cannot start within this many ms (503 deadline_exceeded) [off]")
     p.add_argument("--drain-timeout-s", dest="drain_timeout_s", type=float,
                    help="on SIGTERM, seconds for queued and running frames to finish before the rest get 503 [30]")
     p.add_argument("--record", type=Path, metavar="DIR", help="record gate features of served frames to DIR")

@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     queue_size: int = Field(8, ge=1)  # frames that may wait for the worker; more get 429 at once
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)  # request body / WebSocket message limit → 413
     retry_after_s: int = Field(1, ge=0)  # Retry-After seconds sent with 429 and 503
+    # a frame that cannot start within this many ms of arriving is refused (503 deadline_exceeded); None: no
+    # server-wide bound, only the clients' own deadlines (X-Deadline-Ms, deadline_ms)
+    max_queue_delay_ms: float | None = Field(None, gt=0)
     drain_timeout_s: float = Field(30.0, ge=0)  # on SIGTERM: time for queued and running frames to finish
     log_level: str = "info"
 

@@ -12,6 +12,7 @@ from collections.abc import Awaitable
 from typing import Any
 
 from bluevla.clients.protocol import (
+    MAX_DEADLINE_MS,
     MSGPACK_CONTENT_TYPES,
     Observation,
     ProtocolError,
@@ -22,7 +23,7 @@ from bluevla.clients.protocol import (
     unpackb,
 )
 from bluevla.models.types import Cancelled, Decision, EgoState, Frame, FrameTags
-from bluevla.service.worker import Job, NotReady, QueueFull, ShuttingDown
+from bluevla.service.worker import DeadlineExceeded, Job, NotReady, QueueFull, ShuttingDown
 
 log = logging.getLogger("bluevla.transport")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -62,6 +63,28 @@ def parse_body(body: bytes, *, binary: bool, record_enabled: bool) -> Observatio
         raise ProtocolError("invalid_field", "this server was started without --record DIR; nothing would be "
                                              "recorded", field="record")
     return obs
+
+
+def parse_deadline_header(header: str | None) -> float | None:
+    """X-Deadline-Ms: milliseconds after the server receives the request by which the frame must start.
+    Relative, so the client's and the server's clocks need not agree."""
+    if header is None:
+        return None
+    try:
+        ms = float(header)
+    except ValueError:
+        ms = float("nan")
+    if not (0 < ms <= MAX_DEADLINE_MS):
+        raise ProtocolError("invalid_field", f"must be a number of milliseconds in (0, {MAX_DEADLINE_MS:g}]",
+                            field="x-deadline-ms")
+    return ms
+
+
+def start_deadline(received: float, settings: Any, *budgets_ms: float | None) -> float | None:
+    """The monotonic time by which a frame must start: the tightest of the client's budgets and
+    --max-queue-delay-ms; None when there is none."""
+    given = [ms for ms in (*budgets_ms, settings.max_queue_delay_ms) if ms is not None]
+    return received + min(given) / 1000.0 if given else None
 
 
 def to_frame(obs: Observation, request_id: str) -> Frame:
@@ -114,8 +137,13 @@ def describe_error(state: Any, exc: BaseException, rid: str | None) -> tuple[int
         return exc.status, exc.to_wire(rid), {}
     if isinstance(exc, QueueFull):
         metrics.reject("queue_full")
-        return 429, error_to_wire("queue_full", f"server busy: {exc}; retry after {retry} s", status=429,
-                                  request_id=rid), {"Retry-After": retry}
+        backlog = state.retry_after()
+        return 429, error_to_wire("queue_full", f"server busy: {exc}; retry after {backlog} s", status=429,
+                                  request_id=rid), {"Retry-After": backlog}
+    if isinstance(exc, DeadlineExceeded):  # 503, not 429: the server is behind, the client did nothing wrong
+        metrics.reject("deadline")
+        return 503, error_to_wire("deadline_exceeded", str(exc), status=503, request_id=rid), {
+            "Retry-After": state.retry_after()}
     if isinstance(exc, NotReady):
         metrics.reject("not_ready")
         return 503, error_to_wire("not_ready", str(exc), status=503, request_id=rid), {"Retry-After": retry}

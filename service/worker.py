@@ -8,96 +8,22 @@ tokens (`cancelled=`), and a job cancelled while still queued is skipped without
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import queue
 import threading
 import time
-import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
 
 from bluevla.clients.protocol import ProtocolError
-from bluevla.models.types import Cancelled, Decision, Frame, ModelInfo, Policy
+from bluevla.models.types import Cancelled, Decision, ModelInfo, Policy
+from bluevla.service.backlog import ServiceTimes
+from bluevla.service.jobs import DeadlineExceeded, Job, NotReady, QueueFull, ShuttingDown
 from bluevla.service.metrics import ServiceMetrics
+
+__all__ = ["DeadlineExceeded", "InferenceWorker", "Job", "NotReady", "QueueFull", "ShuttingDown", "input_error"]
 
 log = logging.getLogger("bluevla.worker")
 _INPUT_FIELDS = ("image", "speed", "target_points", "mode", "ego")
-
-
-class QueueFull(Exception):
-    """The bounded queue has no room: answer 429 with Retry-After."""
-
-
-class NotReady(Exception):
-    """The policy is not loaded and warmed up yet: answer 503."""
-
-
-class ShuttingDown(Exception):
-    """The server is draining: new frames are refused, and frames the drain timeout left unfinished are failed
-    with this (answer a JSON 503 with Retry-After, so a client moves to another replica)."""
-
-
-@dataclass
-class Job:
-    """One frame in flight. `events` (streaming only) receives ("gate", p, language), ("token", piece) ... and
-    finally ("done",), always in that order (call_soon_threadsafe keeps the worker's order)."""
-
-    frame: Frame
-    loop: asyncio.AbstractEventLoop
-    request_id: str = field(default_factory=lambda: uuid.uuid4().hex)
-    received: float = field(default_factory=time.monotonic)  # monotonic seconds when the request arrived
-    events: asyncio.Queue | None = None
-    future: asyncio.Future = field(init=False)  # resolves to a Decision, or raises
-    started: float | None = None  # monotonic seconds when the worker took it
-    _cancel: threading.Event = field(default_factory=threading.Event)
-    cancel_error: BaseException | None = None  # what the client hears when the server (not the client) cancelled
-
-    def __post_init__(self) -> None:
-        self.future = self.loop.create_future()
-        # a client that left never reads its future: mark the exception seen so asyncio does not warn
-        self.future.add_done_callback(lambda f: f.cancelled() or f.exception())
-
-    def cancel(self, error: BaseException | None = None) -> None:
-        """Stop this job's work; `error` is the answer its client gets (None: the client left, nobody hears)."""
-        if error is not None and self.cancel_error is None:
-            self.cancel_error = error
-        self._cancel.set()
-
-    @property
-    def cancelled(self) -> bool:
-        return self._cancel.is_set()
-
-    def elapsed_s(self) -> float:
-        """Seconds since the request arrived (the request-duration metric)."""
-        return time.monotonic() - self.received
-
-    def queue_ms(self) -> float:
-        return 1000.0 * ((self.started or time.monotonic()) - self.received)
-
-    def _post(self, fn: Callable, *args: Any) -> None:
-        """Hand something to the event loop from the worker thread (the loop may be gone at shutdown)."""
-        try:
-            self.loop.call_soon_threadsafe(fn, *args)
-        except RuntimeError:
-            pass
-
-    def _emit(self, *event: Any) -> None:
-        if self.events is not None:
-            self._post(self.events.put_nowait, event)
-
-    def _resolve(self, result: Any = None, error: BaseException | None = None) -> None:
-        def settle() -> None:
-            if self.future.done():
-                return
-            if error is not None:
-                self.future.set_exception(error)
-            else:
-                self.future.set_result(result)
-
-        self._post(settle)
-        self._emit("done")  # after every gate/token event: the stream reader stops here
 
 
 def input_error(exc: ValueError) -> ProtocolError:
@@ -127,6 +53,8 @@ class InferenceWorker:
         # running" read from another thread has a gap between the worker's get() and its taking the job
         self._outstanding = 0
         self._lock = threading.Lock()
+        self.times = ServiceTimes()  # measured per-branch service seconds
+        self._queued_s = 0.0  # sum of the queued jobs' estimates
 
     def start(self, load: Callable[[], Policy], on_failure: Callable[[BaseException], None] | None = None) -> None:
         def run() -> None:
@@ -153,13 +81,35 @@ class InferenceWorker:
         if not self.ready.is_set():
             raise NotReady("the policy is still loading or warming up" if self.failure is None
                            else f"the policy failed to load: {self.failure}")
+        estimate = self.times.estimate(job.frame.mode)
         with self._lock:
-            try:
-                self._queue.put_nowait(job)
-            except queue.Full:
-                raise QueueFull(f"{self._queue.maxsize} frames already waiting") from None
+            if self._queue.full():
+                raise QueueFull(f"{self._queue.maxsize} frames already waiting")
+            if job.deadline is not None:
+                start = time.monotonic() + self._backlog_locked()
+                if start > job.deadline:  # refused now rather than when the deadline has passed
+                    raise DeadlineExceeded(f"the frame would start in about {start - job.received:.2f} s, after "
+                                           f"its deadline of {job.deadline - job.received:.2f} s")
+            job.estimate_s = estimate
+            self._queue.put_nowait(job)  # cannot be full: only submit puts, under this lock
             self._outstanding += 1
+            self._queued_s += estimate
         self.metrics.waiting.inc()
+        if job.deadline is not None:  # answer at the deadline even if the estimate was wrong
+            timer = job.loop.call_later(max(0.0, job.deadline - time.monotonic()), job.expire)
+            job.future.add_done_callback(lambda _: timer.cancel())
+
+    def _backlog_locked(self) -> float:
+        running = self._running
+        left = 0.0
+        if running is not None and running.started is not None:
+            left = max(0.0, running.estimate_s - (time.monotonic() - running.started))
+        return self._queued_s + left
+
+    def backlog_s(self) -> float:
+        """Expected seconds until the work already accepted is done (queued estimates + the running rest)."""
+        with self._lock:
+            return self._backlog_locked()
 
     def stop_admitting(self) -> None:
         """The drain's first step: from now on submit raises ShuttingDown; queued and running frames go on."""
@@ -173,6 +123,10 @@ class InferenceWorker:
     def _answered(self) -> None:
         with self._lock:
             self._outstanding -= 1
+
+    def _dequeued(self, job: Job) -> None:
+        with self._lock:
+            self._queued_s = max(0.0, self._queued_s - job.estimate_s)
 
     def fail_pending(self) -> int:
         """The drain timed out: answer every queued frame with ShuttingDown and stop the running one (its client
@@ -193,6 +147,7 @@ class InferenceWorker:
                 return failed
             if job is not None:
                 self.metrics.waiting.dec()
+                self._dequeued(job)
                 job._resolve(error=ShuttingDown("the server shut down before this frame could run"))
                 self._answered()
                 failed += 1
@@ -218,12 +173,20 @@ class InferenceWorker:
             if job is None:
                 return
             self.metrics.waiting.dec()
-            if job.cancelled:  # its client left while it waited (or the server cancelled it)
+            self._dequeued(job)
+            if job.deadline is not None and time.monotonic() > job.deadline:
+                job.expire()  # the timer had not fired yet: it is late all the same, and never starts
+            if job.expired:  # already answered deadline_exceeded
+                self._answered()
+                continue
+            # its client left while it waited (or the server cancelled it), or the deadline timer just took it
+            if job.cancelled or not job.claim("started"):
                 job._resolve(error=job.cancel_error or Cancelled())
                 self._answered()
                 continue
             job.started = time.monotonic()
-            self._running = job
+            with self._lock:
+                self._running = job
             self.metrics.running.inc()
             decision, error = None, None
             try:
@@ -235,6 +198,8 @@ class InferenceWorker:
             except Exception as exc:  # one bad frame must not kill the worker
                 log.exception("inference failed for request %s", job.request_id)
                 error = exc
+            if decision is not None:
+                self.times.observe(job.frame.mode, decision.language, time.monotonic() - job.started)
             # not running any more before anyone hears the answer: a scrape right after a reply reads 0
             self.metrics.running.dec()
             self._running = None
