@@ -15,6 +15,7 @@ import base64
 import binascii
 import json
 import math
+import re
 import struct
 import zlib
 from collections.abc import Mapping
@@ -38,6 +39,9 @@ MAX_ABS_SPEED = 1000.0  # m/s; keeps the prompt's number formatting bounded
 _JPEG_MAGIC = b"\xff\xd8\xff"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _REFUSED_DTYPE_KINDS = ("O", "V", "c")  # object (pickle), void/structured, complex
+_NUMERIC_DTYPE_KINDS = ("i", "u", "f")  # what a number field accepts as an array: no bool, no strings
+_OBJECT_REPR = re.compile(r"<[^<>]*? at 0x[0-9a-fA-F]+>")  # e.g. <_io.BytesIO object at 0x7f…>
+_MAX_MESSAGE_CHARS = 300
 
 
 class ProtocolError(ValueError):
@@ -60,6 +64,19 @@ def error_to_wire(
 ) -> dict[str, Any]:
     """The error body every endpoint uses (HTTP JSON body, WebSocket text frame, SSE `error` event)."""
     return {"error": {"kind": kind, "message": message, "field": field, "status": status, "request_id": request_id}}
+
+
+def clean_message(text: str) -> str:
+    """An error text fit for a client: object reprs (they show heap addresses) replaced, length bounded."""
+    text = _OBJECT_REPR.sub("the input", text)
+    return text if len(text) <= _MAX_MESSAGE_CHARS else text[:_MAX_MESSAGE_CHARS - 1] + "…"
+
+
+def _type_name(value: Any) -> str:
+    """What a wrong value was, without echoing it (a repr can be long, or show an address)."""
+    if isinstance(value, np.ndarray):
+        return f"a {value.dtype} array"
+    return type(value).__name__
 
 
 def branch_name(language: bool) -> Branch:
@@ -98,7 +115,7 @@ def _decode_ndarray(obj: Mapping) -> np.ndarray | _MalformedArray:
         shape = tuple(int(s) for s in _get(obj, "shape"))
         data = _get(obj, "data")
     except (TypeError, ValueError) as exc:
-        return _MalformedArray(f"bad ndarray header ({exc})")
+        return _MalformedArray(f"bad ndarray header ({clean_message(str(exc))})")
     if dtype.kind in _REFUSED_DTYPE_KINDS:
         return _MalformedArray(f"dtype {dtype} is not allowed on the wire")
     if not isinstance(data, (bytes, bytearray)) or any(s < 0 for s in shape):
@@ -119,7 +136,7 @@ def _object_hook(obj: dict) -> Any:
                 return _MalformedArray(f"dtype {dtype} is not allowed on the wire")
             return dtype.type(_get(obj, "data"))
         except (TypeError, ValueError) as exc:
-            return _MalformedArray(f"bad numpy scalar ({exc})")
+            return _MalformedArray(f"bad numpy scalar ({clean_message(str(exc))})")
     return obj
 
 
@@ -135,9 +152,14 @@ def unpackb(data: bytes, *, strict: bool = True) -> Any:
         obj = msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=False)
     except ProtocolError:
         raise
-    except Exception as exc:  # msgpack raises several unrelated types for garbage input
-        raise ProtocolError("malformed_msgpack", f"body is not valid msgpack ({type(exc).__name__}: {exc})",
+    except msgpack.StackError:
+        raise ProtocolError("malformed_msgpack", "body is nested deeper than the decoder allows",
                             status=400) from None
+    except UnicodeDecodeError:  # a str-typed map key or value that is not UTF-8
+        raise ProtocolError("malformed_msgpack", "body holds a string that is not valid UTF-8", status=400) from None
+    except Exception as exc:  # msgpack raises several unrelated types for garbage input
+        reason = clean_message(str(exc)) or "truncated or not msgpack"
+        raise ProtocolError("malformed_msgpack", f"body is not valid msgpack ({reason})", status=400) from None
     if strict:
         _raise_on_malformed(obj, None)
     return obj
@@ -158,8 +180,13 @@ def loads_json(body: bytes | str) -> Any:
     """JSON body → object; NaN/Infinity literals are read so that validation can name the field they sit in."""
     try:
         return json.loads(body)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ProtocolError("malformed_json", f"body is not valid JSON ({exc})", status=400) from None
+    except RecursionError:  # deep nesting: the stdlib parser recurses per level
+        raise ProtocolError("malformed_json", "body is nested deeper than the parser allows", status=400) from None
+    except UnicodeDecodeError:
+        raise ProtocolError("malformed_json", "body is not valid UTF-8", status=400) from None
+    except ValueError as exc:
+        raise ProtocolError("malformed_json", f"body is not valid JSON ({clean_message(str(exc))})",
+                            status=400) from None
 
 
 # ---------------------------------------------------------------- images
@@ -217,13 +244,29 @@ def _validate_image(value: Any, *, from_json: bool) -> np.ndarray | bytes:
     raise ProtocolError("invalid_image", f"expected a {kind}, got {type(value).__name__}", field="image")
 
 
+def _is_number(value: Any) -> bool:
+    """A real number as the wire sends one: int or float (numpy's too), never a bool or a numeric string."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def _validate_target_points(value: Any) -> np.ndarray:
     if isinstance(value, _MalformedArray):
         raise ProtocolError("invalid_field", value.reason, field="target_points")
-    try:
-        points = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ProtocolError("invalid_field", "must be numbers, shape (2, 2)", field="target_points") from None
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in _NUMERIC_DTYPE_KINDS:  # np.asarray would turn "1.5" strings into numbers
+            raise ProtocolError("invalid_field", f"must be an int or float array, got {value.dtype}",
+                                field="target_points")
+        points = value.astype(np.float64)
+    elif isinstance(value, (list, tuple)):
+        # checked level by level, so a deeply nested or ragged list never reaches numpy
+        if len(value) != 2 or not all(isinstance(row, (list, tuple)) and len(row) == 2 for row in value):
+            raise ProtocolError("invalid_field", "must be two [x, y] pairs, shape (2, 2)", field="target_points")
+        if not all(_is_number(v) for row in value for v in row):
+            raise ProtocolError("invalid_field", "must hold numbers (not strings or bools)", field="target_points")
+        points = np.array(value, dtype=np.float64)
+    else:
+        raise ProtocolError("invalid_field", f"must be a (2, 2) array or list of numbers, got {_type_name(value)}",
+                            field="target_points")
     if points.shape != (2, 2):
         raise ProtocolError("invalid_field", f"shape must be (2, 2), got {points.shape}", field="target_points")
     if not np.isfinite(points).all():
@@ -238,12 +281,13 @@ class Ego(BaseModel):
     """The ego state as the client reports it: world metres, radians, m/s, m/s² (recorded, fed to kinematic gates)."""
 
     model_config = ConfigDict(frozen=True, extra="ignore")
-    x: float = Field(0.0, allow_inf_nan=False)
-    y: float = Field(0.0, allow_inf_nan=False)
-    yaw: float = Field(0.0, allow_inf_nan=False)
-    speed: float = Field(0.0, allow_inf_nan=False)
-    acceleration: float = Field(0.0, allow_inf_nan=False)
-    steer: float = Field(0.0, allow_inf_nan=False, ge=-1.0, le=1.0)
+    # strict: a number on the wire, never a string that looks like one (ints are numbers too)
+    x: float = Field(0.0, allow_inf_nan=False, strict=True)
+    y: float = Field(0.0, allow_inf_nan=False, strict=True)
+    yaw: float = Field(0.0, allow_inf_nan=False, strict=True)
+    speed: float = Field(0.0, allow_inf_nan=False, strict=True)
+    acceleration: float = Field(0.0, allow_inf_nan=False, strict=True)
+    steer: float = Field(0.0, allow_inf_nan=False, ge=-1.0, le=1.0, strict=True)
 
 
 class Observation(BaseModel):
@@ -251,16 +295,16 @@ class Observation(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="ignore", arbitrary_types_allowed=True)
     image: Any  # np.ndarray (H, W, 3) uint8 | bytes; checked by parse_observation
-    speed: float = Field(allow_inf_nan=False, ge=-MAX_ABS_SPEED, le=MAX_ABS_SPEED)  # m/s
+    speed: float = Field(allow_inf_nan=False, ge=-MAX_ABS_SPEED, le=MAX_ABS_SPEED, strict=True)  # m/s
     target_points: Any  # np.ndarray (2, 2) float32, ego frame metres, x forward, y left
     mode: Literal["gate", "language", "direct"] = "gate"
-    route_id: str | None = Field(None, max_length=256)
-    frame: int | None = Field(None, ge=0)
-    seed: int | None = None
+    route_id: str | None = Field(None, max_length=256, strict=True)
+    frame: int | None = Field(None, ge=0, strict=True)
+    seed: int | None = Field(None, strict=True)
     ego: Ego | None = None
-    record: bool = False  # per-frame opt-in to feature recording
+    record: bool = Field(False, strict=True)  # per-frame opt-in to feature recording
     # ms after the server receives the frame by which it must start, else 503 deadline_exceeded at once
-    deadline_ms: float | None = Field(None, gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False)
+    deadline_ms: float | None = Field(None, gt=0, le=MAX_DEADLINE_MS, allow_inf_nan=False, strict=True)
 
 
 def _plain(value: Any) -> Any:
@@ -272,11 +316,26 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _text_keys(obj: Mapping, where: str | None) -> dict[str, Any]:
+    """A map's keys as text; msgpack bin keys must be UTF-8 (an undecodable key is the client's mistake)."""
+    out = {}
+    for k, v in obj.items():
+        if isinstance(k, bytes):
+            try:
+                k = k.decode()
+            except UnicodeDecodeError:
+                place = "a key of this map" if where else "a top-level key"
+                raise ProtocolError("malformed_msgpack", f"{place} is not valid UTF-8", field=where,
+                                    status=400) from None
+        out[str(k)] = v
+    return out
+
+
 def parse_observation(obj: Any, *, from_json: bool = False) -> Observation:
     """A decoded request body → Observation, or ProtocolError naming the first bad field."""
     if not isinstance(obj, Mapping):
         raise ProtocolError("invalid_field", f"body must be a map of observation keys, got {type(obj).__name__}")
-    raw = {(k.decode() if isinstance(k, bytes) else str(k)): v for k, v in obj.items()}
+    raw = _text_keys(obj, None)
     for key in ("image", "speed", "target_points"):
         if key not in raw or raw[key] is None:
             raise ProtocolError("missing_field", "required", field=key)
@@ -286,14 +345,15 @@ def parse_observation(obj: Any, *, from_json: bool = False) -> Observation:
     if mode is None:
         mode = "gate"
     if mode not in MODES:
-        raise ProtocolError("unknown_mode", f"must be one of {'|'.join(MODES)}, got {mode!r}", field="mode")
+        got = repr(mode[:40]) if isinstance(mode, str) else _type_name(mode)
+        raise ProtocolError("unknown_mode", f"must be one of {'|'.join(MODES)}, got {got}", field="mode")
     for key, value in raw.items():
         if isinstance(value, _MalformedArray):
             raise ProtocolError("invalid_field", value.reason, field=key)
     fields = {k: _plain(v) for k, v in raw.items() if k not in ("image", "target_points")}
     fields["mode"] = mode
     if isinstance(fields.get("ego"), Mapping):
-        fields["ego"] = {(k.decode() if isinstance(k, bytes) else k): _plain(v) for k, v in fields["ego"].items()}
+        fields["ego"] = {k: _plain(v) for k, v in _text_keys(fields["ego"], "ego").items()}
     if isinstance(fields.get("route_id"), int) and not isinstance(fields["route_id"], bool):
         fields["route_id"] = str(fields["route_id"])
     if isinstance(fields.get("speed"), bool):
@@ -306,7 +366,8 @@ def parse_observation(obj: Any, *, from_json: bool = False) -> Observation:
         first = exc.errors()[0]
         field = ".".join(str(p) for p in first["loc"]) or None
         kind = "missing_field" if first["type"] == "missing" else "invalid_field"
-        raise ProtocolError(kind, f"{first['msg']} (got {first.get('input')!r:.60})", field=field) from None
+        got = f" (got {_type_name(first['input'])})" if kind == "invalid_field" and "input" in first else ""
+        raise ProtocolError(kind, f"{first['msg']}{got}", field=field) from None
 
 
 def observation_to_wire(

@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from bluevla.clients.protocol import ProtocolError
+from bluevla.clients.protocol import ProtocolError, clean_message
 from bluevla.models.types import Cancelled, Decision, ModelInfo, Policy
 from bluevla.service.backlog import ServiceTimes
 from bluevla.service.jobs import DeadlineExceeded, Job, NotReady, QueueFull, ShuttingDown
@@ -28,7 +28,7 @@ _INPUT_FIELDS = ("image", "speed", "target_points", "mode", "ego")
 
 def input_error(exc: ValueError) -> ProtocolError:
     """The policy's ValueError("<field>: ...") → ProtocolError naming that field (422)."""
-    text = str(exc)
+    text = clean_message(str(exc))  # e.g. PIL's "cannot identify image file <_io.BytesIO object at 0x…>"
     name = text.split(":", 1)[0].strip()
     if name in _INPUT_FIELDS:
         kind = "invalid_image" if name == "image" else "invalid_field"

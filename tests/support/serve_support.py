@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import msgpack
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -81,6 +82,30 @@ def bad_requests(image: np.ndarray) -> list[tuple[str, bytes, dict[str, str], in
         ("unsupported content type", P.packb(small), {"content-type": "text/plain"}, 415, "unsupported_media_type",
          "content-type"),
         ("no content type", P.packb(small), {"content-type": ""}, 415, "unsupported_media_type", "content-type"),
+        *strictness_cases(image),
+    ]
+
+
+def strictness_cases(image: np.ndarray) -> list[tuple[str, bytes, dict[str, str], int, str, str | None]]:
+    """Mistakes that were answered 500 (RecursionError, UnicodeDecodeError) or accepted though wrong."""
+    small = P.observation_to_wire(image[:64, :64], 4.0, TARGET_POINTS, mode="direct")
+    as_json = P.observation_to_wire(image[:8, :8], 4.0, TARGET_POINTS, mode="direct", binary=False)
+    bad_key = msgpack.packb({b"\xff\xfe": 1}, use_bin_type=True)[1:]  # one bin-typed key/value pair
+    return [
+        ("deeply nested json", b'{"image": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", JSON, 400,
+         "malformed_json", None),
+        ("deeply nested msgpack", b"\x91" * 100_000 + b"\xc0", MSGPACK, 400, "malformed_msgpack", None),
+        ("msgpack key not utf-8", bytes([0x80 | (len(small) + 1)]) + P.packb(small)[1:] + bad_key, MSGPACK, 400,
+         "malformed_msgpack", None),
+        ("ego key not utf-8", P.packb(small | {"ego": {b"\xff": 1.0}}), MSGPACK, 400, "malformed_msgpack", "ego"),
+        ("target points unicode array", P.packb(small | {"target_points": np.array([["1", "2"], ["3", "4"]])}),
+         MSGPACK, 422, "invalid_field", "target_points"),
+        ("target points strings", json.dumps(as_json | {"target_points": [["6", "0"], ["14", "1"]]}).encode(), JSON,
+         422, "invalid_field", "target_points"),
+        ("speed as a string", json.dumps(as_json | {"speed": "5"}).encode(), JSON, 422, "invalid_field", "speed"),
+        ("ego speed as a string", P.packb(small | {"ego": {"speed": "5"}}), MSGPACK, 422, "invalid_field",
+         "ego.speed"),
+        ("frame as a float", P.packb(small | {"frame": 2.5}), MSGPACK, 422, "invalid_field", "frame"),
     ]
 
 
