@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse
 from bluevla.clients.protocol import ServerMetadata, error_to_wire
 from bluevla.models.types import Policy
 from bluevla.service.metrics import ServiceMetrics
+from bluevla.service.security import AccessGuard
 from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker
 
@@ -109,6 +110,9 @@ def create_app(
 
     app = FastAPI(title="bluevla", summary="Gated VLA driving decisions", lifespan=lifespan)
     app.state.service = state
+    key = settings.api_key.get_secret_value() if settings.api_key is not None else None
+    app.add_middleware(AccessGuard, api_key=key, protect_metrics=settings.protect_metrics,
+                       allowed_origins=settings.allowed_origins)
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:

@@ -54,7 +54,8 @@ async def info(request: Request) -> JSONResponse:
         "policy": state.worker.info.to_dict(),
         "service": {"queue_size": s.queue_size, "max_body_bytes": s.max_body_bytes,
                     "fps_window_s": s.fps_window_s, "ratio_window_frames": s.ratio_window_frames,
-                    "record_dir": str(s.record) if s.record else None, "record_mode": s.record_mode,
+                    # whether, never where: a local path tells a client about the host
+                    "recording": s.record is not None, "record_mode": s.record_mode,
                     "frames_recorded": recorded or 0},
     }
     return JSONResponse(body)

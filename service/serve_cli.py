@@ -34,6 +34,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record", type=Path, metavar="DIR", help="record gate features of served frames to DIR")
     p.add_argument("--record-mode", dest="record_mode", choices=("all", "opt-in"),
                    help="record every frame, or only observations with record: true [all]")
+    p.add_argument("--api-key", dest="api_key", metavar="KEY",
+                   help="require this key on /v1/* (prefer BLUEVLA_API_KEY: a flag shows in the process list)")
+    p.add_argument("--protect-metrics", dest="protect_metrics", action="store_const", const=True,
+                   help="require the API key on /metrics too")
+    p.add_argument("--allow-origin", dest="allowed_origins", action="append", metavar="ORIGIN",
+                   help="an Origin allowed to open /v1/ws (repeatable; env: a JSON list) [none]")
     p.add_argument("--log-level", dest="log_level", choices=("critical", "error", "warning", "info", "debug"),
                    help="log level [info]")
     p.set_defaults(func=serve)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -34,6 +34,11 @@ class Settings(BaseSettings):
     max_queue_delay_ms: float | None = Field(None, gt=0)
     drain_timeout_s: float = Field(30.0, ge=0)  # on SIGTERM: time for queued and running frames to finish
     log_level: str = "info"
+
+    # access (service/security.py)
+    api_key: SecretStr | None = None  # when set, /v1/* needs "Authorization: Bearer KEY" or "Api-Key KEY"
+    protect_metrics: bool = False  # /metrics needs the key too (it stays open by default, for Prometheus)
+    allowed_origins: list[str] = []  # WebSocket handshakes carrying another Origin are refused (403)
 
     # metrics windows
     fps_window_s: float = Field(10.0, gt=0)  # bluevla_fps counts frames finished in the last this many seconds

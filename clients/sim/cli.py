@@ -28,6 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "simulated second); reaching it ends the route as a timeout [the route's time limit]")
     p.add_argument("--record", action="store_true",
                    help="ask the service to record gate features (it must run with --record DIR)")
+    p.add_argument("--features", type=Path, metavar="DIR",
+                   help="with --record: the service's --record DIR, written to the manifest as this run's features")
     p.add_argument("--video", type=Path, metavar="PATH", help="write the first route as .gif or .mp4")
     p.add_argument("--protocol", default="http", choices=("http", "ws"), help="HTTP POST or WebSocket [http]")
     p.add_argument("--manifest", type=Path, metavar="PATH",
@@ -52,7 +54,7 @@ def sim(args: argparse.Namespace) -> int:
 
     settings = SimSettings(
         url=args.url, scenario=args.scenario, out=args.out, episodes=args.episodes, seed=args.seed, mode=args.mode,
-        max_steps=args.max_steps, record=args.record, video=args.video, protocol=args.protocol,
+        max_steps=args.max_steps, record=args.record, features=args.features, video=args.video, protocol=args.protocol,
         first_episode=args.first_episode, manifest=args.manifest, timeout_s=args.timeout_s,
         ready_timeout_s=args.ready_timeout_s, policy=args.policy, lane_keeper_speed=args.lane_keeper_speed)
     try:

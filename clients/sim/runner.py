@@ -2,7 +2,7 @@
 
 Writes into `--out DIR`:
 - `results.json`: the CARLA/Bench2Drive leaderboard merged result file (one record per route; clients/sim/results.py)
-- `manifest.json`: the gate toolkit's manifest with this run (`features` = the service's record folder when
+- `manifest.json`: the gate toolkit's manifest with this run (`features` = the folder `--features DIR` names, with
   `--record`); `--manifest PATH` also adds the run to a shared manifest, so runs of several modes and seeds can be
   analysed together (`bluevla analyze impact PATH`)
 - `steps.jsonl`: one line per agent step (ego state, control, target points, gate decision, latencies)
@@ -35,6 +35,9 @@ class SimSettings:
     mode: Mode = "gate"  # gate | language | direct
     max_steps: int | None = None  # per route; reaching it ends the route as a timeout
     record: bool = False  # ask the service to record gate features of every frame
+    # where the service writes them (its --record DIR), for the manifest; the service does not say (no local
+    # paths in /v1/info), so the one who started both names it
+    features: Path | None = None
     video: Path | None = None  # .gif / .mp4 of the first route
     protocol: str = "http"  # http | ws
     first_episode: int = 0
@@ -57,6 +60,8 @@ def check_settings(s: SimSettings) -> None:
     if s.policy != "service" and s.record:
         raise ValueError("--record: records the service's gate features; there is no service with --policy "
                          f"{s.policy}")
+    if s.features is not None and not s.record:
+        raise ValueError("--features: names the folder the service records to; it needs --record")
     if s.protocol not in PROTOCOLS:
         raise ValueError(f"--protocol: expected http or ws, got {s.protocol!r}")
     if s.episodes < 1:
@@ -122,8 +127,7 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
     info = {"backbone": s.policy} if local else service_info(s.url, s.ready_timeout_s)
     image_size = info.get("image_size") or list(CAMERA_HW)
     camera_hw = (int(image_size[0]), int(image_size[1]))
-    record_dir = (info.get("service") or {}).get("record_dir")
-    if s.record and not record_dir:
+    if s.record and not (info.get("service") or {}).get("recording"):
         raise ValueError(f"--record: the service at {s.url} was started without --record DIR; "
                          "nothing would be recorded")
 
@@ -173,7 +177,7 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
 
     document = results_document(records)
     write_json(out / "results.json", document)
-    features = Path(record_dir) if (s.record and record_dir) else None
+    features = Path(s.features) if s.record and s.features is not None else None
     write_json(out / "manifest.json", {"runs": [manifest_entry(s.mode, s.seed, out / "results.json", features, out)]})
     if s.manifest is not None:
         update_manifest(Path(s.manifest), manifest_entry(s.mode, s.seed, out / "results.json", features,

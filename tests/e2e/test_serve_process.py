@@ -124,6 +124,14 @@ def test_raw_websocket_in_band_errors_and_order(server):
         assert [P.unpackb(ws.recv())["frame"] for _ in range(3)] == [0, 1, 2]
 
 
+def test_a_foreign_origin_cannot_open_the_websocket(server):
+    from websockets.exceptions import InvalidStatus
+
+    with pytest.raises(InvalidStatus) as refused:
+        websockets.sync.client.connect(_ws_url(server), origin="http://evil.example")
+    assert refused.value.response.status_code == 403
+
+
 def _wait_metric(http, name: str, at_least: float, timeout_s: float = 15.0, **labels) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:

@@ -39,7 +39,8 @@ def test_sim_episodes_through_the_service_are_scored_and_recorded(served, tmp_pa
     shared_manifest = tmp_path / "manifest.json"
     http_out, ws_out = tmp_path / "direct_s0", tmp_path / "ws_direct_s0"
     done = _bluevla("sim", "--url", base, "--scenario", "intersection", "--episodes", "1", "--seed", "0",
-                    "--mode", "direct", "--max-steps", str(STEPS), "--record", "--out", str(http_out),
+                    "--mode", "direct", "--max-steps", str(STEPS), "--record", "--features", str(record_dir),
+                    "--out", str(http_out),
                     "--manifest", str(shared_manifest), "--video", str(tmp_path / "ep.gif"), "--no-progress")
     assert done.returncode == 0, done.stdout + done.stderr
     done = _bluevla("sim", "--url", base, "--scenario", "highway", "--episodes", "1", "--seed", "0", "--mode", "direct",
