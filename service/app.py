@@ -3,6 +3,7 @@ on its own thread, so the server answers /healthz (200) and /readyz (503) while 
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Callable
 from contextlib import asynccontextmanager
@@ -13,6 +14,7 @@ from fastapi.responses import JSONResponse
 from bluevla.clients.protocol import ServerMetadata, error_to_wire
 from bluevla.models.types import Policy
 from bluevla.service.metrics import ServiceMetrics
+from bluevla.service.security import AccessGuard
 from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker
 
@@ -26,10 +28,27 @@ class ServiceState:
         self.settings = settings
         self.metrics = metrics
         self.worker: InferenceWorker | None = None
+        self.draining = asyncio.Event()  # set when a drain begins: WebSocket sessions close after their last reply
+        self.ws_sessions = 0  # open WebSocket sessions; a drain waits for them to close
 
     @property
     def ready(self) -> bool:
-        return self.worker is not None and self.worker.ready.is_set()
+        """Ready to take frames: loaded, warmed up, and not draining (so a balancer stops sending)."""
+        return self.worker is not None and self.worker.ready.is_set() and not self.draining.is_set()
+
+    def retry_after(self) -> str:
+        """Retry-After for an overloaded server: the measured time the accepted backlog needs."""
+        from bluevla.service.backlog import retry_after_s
+
+        w = self.worker
+        if w is None:
+            return str(self.settings.retry_after_s)
+        return str(retry_after_s(w.backlog_s(), w.times.measured, self.settings.retry_after_s))
+
+    def begin_drain(self) -> None:
+        if self.worker is not None:
+            self.worker.stop_admitting()
+        self.draining.set()
 
     def metadata(self) -> ServerMetadata:
         """openpi's on-connect metadata dict; also the core of /v1/info. Only valid once ready."""
@@ -91,13 +110,15 @@ def create_app(
 
     app = FastAPI(title="bluevla", summary="Gated VLA driving decisions", lifespan=lifespan)
     app.state.service = state
+    key = settings.api_key.get_secret_value() if settings.api_key is not None else None
+    app.add_middleware(AccessGuard, api_key=key, protect_metrics=settings.protect_metrics,
+                       allowed_origins=settings.allowed_origins)
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s", request.url.path)
         metrics.error("internal")
-        return JSONResponse(error_to_wire("internal", f"internal error: {type(exc).__name__}", status=500),
-                            status_code=500)
+        return JSONResponse(error_to_wire("internal", "internal error", status=500), status_code=500)
 
     from bluevla.service import routes_act, routes_ops, routes_ws
 

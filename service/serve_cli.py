@@ -27,9 +27,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
                    help="request body / WebSocket message limit, larger gets 413 [8388608]")
     p.add_argument("--retry-after-s", dest="retry_after_s", type=int, help="Retry-After sent with 429/503 [1]")
+    p.add_argument("--max-queue-delay-ms", dest="max_queue_delay_ms", type=float,
+                   help="refuse a frame that cannot start within this many ms (503 deadline_exceeded) [off]")
+    p.add_argument("--drain-timeout-s", dest="drain_timeout_s", type=float,
+                   help="on SIGTERM, seconds for queued and running frames to finish before the rest get 503 [30]")
     p.add_argument("--record", type=Path, metavar="DIR", help="record gate features of served frames to DIR")
     p.add_argument("--record-mode", dest="record_mode", choices=("all", "opt-in"),
                    help="record every frame, or only observations with record: true [all]")
+    p.add_argument("--api-key", dest="api_key", metavar="KEY",
+                   help="require this key on /v1/* (prefer BLUEVLA_API_KEY: a flag shows in the process list)")
+    p.add_argument("--protect-metrics", dest="protect_metrics", action="store_const", const=True,
+                   help="require the API key on /metrics too")
+    p.add_argument("--allow-origin", dest="allowed_origins", action="append", metavar="ORIGIN",
+                   help="an Origin allowed to open /v1/ws (repeatable; env: a JSON list) [none]")
     p.add_argument("--log-level", dest="log_level", choices=("critical", "error", "warning", "info", "debug"),
                    help="log level [info]")
     p.set_defaults(func=serve)
@@ -44,6 +54,7 @@ def serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from bluevla.service.app import create_app
+    from bluevla.service.drain import DrainingServer
     from bluevla.service.settings import settings_from_args
 
     try:
@@ -77,9 +88,11 @@ def serve(args: argparse.Namespace) -> int:
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level,
         ws_max_size=max(4 * settings.max_body_bytes, 16 * 1024 * 1024),  # larger frames get an in-band 413 first
-        timeout_graceful_shutdown=10,
+        # the drain has answered every accepted frame before uvicorn's own shutdown starts: what is left is
+        # writing the last responses out
+        timeout_graceful_shutdown=5,
     )
-    server = uvicorn.Server(config)
+    server = DrainingServer(config, app.state.service, settings.drain_timeout_s)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the product never reaches a model hub
     server.run()
     if failed:

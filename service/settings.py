@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -29,7 +29,16 @@ class Settings(BaseSettings):
     queue_size: int = Field(8, ge=1)  # frames that may wait for the worker; more get 429 at once
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)  # request body / WebSocket message limit → 413
     retry_after_s: int = Field(1, ge=0)  # Retry-After seconds sent with 429 and 503
+    # a frame that cannot start within this many ms of arriving is refused (503 deadline_exceeded); None: no
+    # server-wide bound, only the clients' own deadlines (X-Deadline-Ms, deadline_ms)
+    max_queue_delay_ms: float | None = Field(None, gt=0)
+    drain_timeout_s: float = Field(30.0, ge=0)  # on SIGTERM: time for queued and running frames to finish
     log_level: str = "info"
+
+    # access (service/security.py)
+    api_key: SecretStr | None = None  # when set, /v1/* needs "Authorization: Bearer KEY" or "Api-Key KEY"
+    protect_metrics: bool = False  # /metrics needs the key too (it stays open by default, for Prometheus)
+    allowed_origins: list[str] = []  # WebSocket handshakes carrying another Origin are refused (403)
 
     # metrics windows
     fps_window_s: float = Field(10.0, gt=0)  # bluevla_fps counts frames finished in the last this many seconds

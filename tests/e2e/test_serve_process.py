@@ -124,6 +124,14 @@ def test_raw_websocket_in_band_errors_and_order(server):
         assert [P.unpackb(ws.recv())["frame"] for _ in range(3)] == [0, 1, 2]
 
 
+def test_a_foreign_origin_cannot_open_the_websocket(server):
+    from websockets.exceptions import InvalidStatus
+
+    with pytest.raises(InvalidStatus) as refused:
+        websockets.sync.client.connect(_ws_url(server), origin="http://evil.example")
+    assert refused.value.response.status_code == 403
+
+
 def _wait_metric(http, name: str, at_least: float, timeout_s: float = 15.0, **labels) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -190,8 +198,8 @@ def test_metrics_after_traffic_match_the_replies(server, http):
 def test_sigterm_stops_the_server_cleanly(server):
     _, _, proc = server
     proc.send_signal(signal.SIGTERM)
-    # uvicorn shuts down gracefully (lifespan exit: worker joined, recorder closed), then re-raises the signal
-    assert proc.wait(30) in (0, -signal.SIGTERM)
+    # an idle server drains at once, then uvicorn shuts down (lifespan exit: worker joined, recorder closed)
+    assert proc.wait(30) == 0
 
 
 def test_serve_refuses_a_missing_gate_file_with_one_line(tmp_path):
