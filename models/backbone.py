@@ -32,7 +32,8 @@ def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
         image_size=[v.image_size, v.image_size],
         patch_size=[v.patch_size, v.patch_size],
         layer_norm_eps=v.layer_norm_eps,
-        use_mean_pooling=False,
+        attention_bias=v.qkv_bias,
+        use_mean_pooling=not v.final_layernorm,  # transformers: mean pooling ⇒ no final LayerNorm
     )
     text = Qwen2Config(
         hidden_size=t.hidden_size,
@@ -44,7 +45,7 @@ def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
         rms_norm_eps=t.rms_norm_eps,
         rope_parameters={"rope_type": "default", "rope_theta": t.rope_theta},
         max_position_embeddings=t.max_position_embeddings,
-        tie_word_embeddings=True,  # as Qwen2-0.5B
+        tie_word_embeddings=t.tie_word_embeddings,  # True as Qwen2-0.5B
     )
     return InternVLConfig(
         vision_config=vision,
@@ -55,7 +56,7 @@ def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
         projector_hidden_act="gelu",
         vision_feature_layer=-1,
         vision_feature_select_strategy="default",  # drop the CLS token
-        tie_word_embeddings=True,
+        tie_word_embeddings=t.tie_word_embeddings,
     )
 
 
@@ -78,8 +79,10 @@ class SimLingoBackbone(nn.Module):
         self.target_point_mlp = nn.Sequential(
             nn.Linear(2, h1), nn.ReLU(), nn.Linear(h1, h2), nn.ReLU(), nn.Linear(h2, d))
         self.action_queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)  # (30, d): 20 path, 10 speed
-        self.path_head = nn.Sequential(nn.Linear(d, 512), nn.SiLU(), nn.Linear(512, 256), nn.SiLU(), nn.Linear(256, 2))
-        self.speed_head = nn.Sequential(nn.Linear(d, 256), nn.SiLU(), nn.Linear(256, 2))
+        out_bias = cfg.head_out_bias
+        self.path_head = nn.Sequential(
+            nn.Linear(d, 512), nn.SiLU(), nn.Linear(512, 256), nn.SiLU(), nn.Linear(256, 2, bias=out_bias))
+        self.speed_head = nn.Sequential(nn.Linear(d, 256), nn.SiLU(), nn.Linear(256, 2, bias=out_bias))
         self.eval().requires_grad_(False)
 
     @property
@@ -161,8 +164,14 @@ def load_backbone_dir(directory: str | Path) -> SimLingoBackbone:
 
 
 def load_backbone(spec: str | Path, *, seed: int = 0) -> SimLingoBackbone:
-    """A preset name ("tiny", "simlingo-1b") or a directory written by `save_backbone`."""
+    """A preset name ("tiny", "simlingo-1b"), a directory written by `save_backbone`, or SimLingo's release
+    (its run folder, checkpoint folder or `pytorch_model.pt`: converted in memory, see models/simlingo.py)."""
     path = Path(spec)
+    if path.exists() and not (path / CONFIG_FILE).is_file():
+        from bluevla.models.simlingo import is_simlingo, load_simlingo
+
+        if is_simlingo(path):
+            return load_simlingo(path)
     if path.is_dir():
         return load_backbone_dir(path)
     if str(spec) in ("tiny", "simlingo-1b"):

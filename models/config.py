@@ -21,6 +21,8 @@ class VisionConfig:
     image_size: int = 448  # tile side, pixels
     patch_size: int = 14  # → (448/14)² = 1024 patches per tile
     layer_norm_eps: float = 1e-6
+    qkv_bias: bool = False  # InternViT-300M's fused qkv has a bias (SimLingo's checkpoint): True there
+    final_layernorm: bool = True  # InternViT's remote code has no LayerNorm after the last layer: False there
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,7 @@ class LanguageConfig:
     rms_norm_eps: float = 1e-6
     rope_theta: float = 1_000_000.0
     max_position_embeddings: int = 32768
+    tie_word_embeddings: bool = True  # LM head = token embedding (Qwen2-0.5B); a checkpoint may untie them
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,7 @@ class BackboneConfig:
     num_speed_queries: int = 10  # positions at 0.25 s steps
     target_point_hidden: tuple[int, int] = (256, 512)  # MLP 2→256→ReLU→512→ReLU→d
     max_new_tokens: int = 100  # language mode budget
+    head_out_bias: bool = True  # SimLingo's route and speed heads end in Linear(…, 2, bias=False): False there
     seed: int = 0  # weights are a function of (config, seed)
 
     @property
