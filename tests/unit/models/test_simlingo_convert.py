@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime
 import json
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -22,13 +23,14 @@ BASE_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<img>", "</img>
 VOCAB = 256 + len(BASE_SPECIALS)
 
 
-def simlingo_key_spec() -> dict[str, tuple[int, ...]]:
+def simlingo_key_spec(D=D, HEADS=HEADS, KV=KV, IMG=IMG) -> dict[str, tuple[int, ...]]:  # noqa: N803
     """SimLingo's state-dict names and shapes at small size: DrivingModel.{vision_model.image_encoder.model
     (InternVLChatModel: vision_model, mlp1), language_model.model (PeftModel over Qwen2ForCausalLM), wp_encoder,
     adaptors.{driving, language}}, one layer each."""
     vit, lm = "vision_model.image_encoder.model.vision_model.", "language_model.model.base_model.model."
     spec = {vit + "embeddings.class_embedding": (1, 1, C), vit + "embeddings.patch_embedding.weight": (C, 3, PATCH,
-            PATCH), vit + "embeddings.patch_embedding.bias": (C,), vit + "embeddings.position_embedding": (1, 5, C)}
+            PATCH), vit + "embeddings.patch_embedding.bias": (C,),
+            vit + "embeddings.position_embedding": (1, 1 + (IMG // PATCH) ** 2, C)}  # CLS + patches
     layer = vit + "encoder.layers.0."
     spec |= {layer + "attn.qkv.weight": (3 * C, C), layer + "attn.qkv.bias": (3 * C,), layer + "attn.proj.weight":
              (C, C), layer + "attn.proj.bias": (C,), layer + "ls1": (C,), layer + "ls2": (C,),
@@ -64,11 +66,11 @@ def simlingo_key_spec() -> dict[str, tuple[int, ...]]:
     return spec
 
 
-def write_release(root, state=None):
+def write_release(root, state=None, D=D, HEADS=HEADS, KV=KV, IMG=IMG):  # noqa: N803
     """<root>/run/{.hydra/config.yaml, checkpoints/epoch=013.ckpt/pytorch_model.pt} and <root>/base."""
     g = torch.Generator().manual_seed(0)
     if state is None:
-        state = {k: torch.randn(shape, generator=g) * 0.5 for k, shape in simlingo_key_spec().items()}
+        state = {k: torch.randn(shape, generator=g) * 0.5 for k, shape in simlingo_key_spec(D, HEADS, KV, IMG).items()}
         lm = "language_model.model.base_model.model."
         for alias in (lm + "embed_tokens.weight", lm + "lm_head.weight", "adaptors.language.embed_tokens.weight",
                       "adaptors.language.lm_head.weight"):  # tied: one tensor stored under every name
@@ -234,3 +236,36 @@ def test_pickled_objects_are_refused_not_executed(tmp_path):
     run, base, _ = write_release(tmp_path, {"x": torch.zeros(1), "when": datetime.date(2025, 1, 1)})
     with pytest.raises(ValueError, match="weights_only"):
         load_simlingo(run, base=base)
+
+
+def test_converted_896_wide_checkpoint_serves_a_frame_behind_the_released_gate(shared_data, tmp_path):
+    """448² tiles and d = 896 as SimLingo: a frame goes through the app, and BLUE's gate takes its hidden state."""
+    from fastapi.testclient import TestClient
+
+    from bluevla.models.gate import load_onnx_gate
+    from bluevla.models.policy import Policy
+    from bluevla.models.toolkit.gate_import import build_gate_module, import_blue, load_blue_checkpoint
+    from bluevla.models.types import Frame
+    from bluevla.service.app import create_app
+    from bluevla.service.settings import Settings
+
+    from serve_support import JSON, json_body, wait_ready
+
+    run, base, _ = write_release(tmp_path, D=896, HEADS=14, KV=2, IMG=448)
+    model = load_simlingo(run, base=base)
+    assert model.hidden_size == 896 and model.cfg.tokens_per_tile == 256
+    import_blue(shared_data / "blue_release" / "blue_simlingo_gate.pt", tmp_path / "blue.onnx")
+    policy = Policy(model, load_onnx_gate(tmp_path / "blue.onnx"))
+    image = torch.randint(0, 256, (512, 1024, 3), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    with TestClient(create_app(Settings(max_body_bytes=4 * 1024 * 1024), policy)) as client:
+        wait_ready(client)
+        reply = client.post("/v1/act", content=json_body(image.numpy(), "gate"), headers=JSON)
+    assert reply.status_code == 200, reply.text
+    body = reply.json()
+    assert len(body["route"]) == 20 and len(body["speed_wps"]) == 10
+    # the served probability is BLUE's MLP on this model's prefill hidden state (d = 896)
+    d = policy.infer(Frame(image.numpy(), 4.0, np.array([[6.0, 0.0], [14.0, 1.0]], np.float32), mode="direct"))
+    module = build_gate_module(load_blue_checkpoint(shared_data / "blue_release" / "blue_simlingo_gate.pt")).eval()
+    with torch.no_grad():
+        want = float(module(torch.from_numpy(d.hidden[None]))[0])
+    assert d.hidden.shape == (896,) and abs(body["gate_prob"] - want) < 1e-4
