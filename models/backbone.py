@@ -163,12 +163,26 @@ def load_backbone_dir(directory: str | Path) -> SimLingoBackbone:
     return model.eval().requires_grad_(False)
 
 
+def load_simlingo(src: str | Path, base: str | Path | None = None) -> SimLingoBackbone:
+    """SimLingo's release converted in memory (models/simlingo.py), fp32; every parameter filled, shapes exact."""
+    from bluevla.models.simlingo import read_release
+    from bluevla.models.simlingo_keys import check_against
+
+    cfg, tok, mapped = read_release(src, base)
+    model = SimLingoBackbone(cfg, tok)
+    check_against(model.state_dict(), mapped)
+    model.load_state_dict(mapped, strict=True)
+    if cfg.language.tie_word_embeddings:
+        model.vlm.tie_weights()
+    return model.eval().requires_grad_(False)
+
+
 def load_backbone(spec: str | Path, *, seed: int = 0) -> SimLingoBackbone:
     """A preset name ("tiny", "simlingo-1b"), a directory written by `save_backbone`, or SimLingo's release
     (its run folder, checkpoint folder or `pytorch_model.pt`: converted in memory, see models/simlingo.py)."""
     path = Path(spec)
     if path.exists() and not (path / CONFIG_FILE).is_file():
-        from bluevla.models.simlingo import is_simlingo, load_simlingo
+        from bluevla.models.simlingo import is_simlingo
 
         if is_simlingo(path):
             return load_simlingo(path)

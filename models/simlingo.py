@@ -15,7 +15,7 @@ import torch
 from tokenizers import Tokenizer
 
 from bluevla.models.config import BackboneConfig, LanguageConfig, VisionConfig
-from bluevla.models.simlingo_keys import check_against, map_state_dict
+from bluevla.models.simlingo_keys import map_state_dict
 from bluevla.models.tokenizer import SPECIAL_TOKENS
 
 WEIGHT_NAMES = ("pytorch_model.pt", "model.safetensors")
@@ -157,10 +157,9 @@ def find_base(weights: Path) -> Path:
                             f"{BASE_ENV} or convert with `bluevla convert simlingo SRC --base DIR --out DIR`")
 
 
-def load_simlingo(src: str | Path, base: str | Path | None = None):
-    """The converted backbone (fp32, eval, frozen); every source key used and every parameter filled."""
-    from bluevla.models.backbone import SimLingoBackbone
-
+def read_release(src: str | Path, base: str | Path | None = None) -> tuple[BackboneConfig, Tokenizer, dict]:
+    """(config, tokenizer, bluevla state dict) from SimLingo's files; every source key used or a checked alias.
+    The model is built by `bluevla.models.backbone.load_simlingo` (kept there: no import cycle)."""
     weights = find_weights(src)
     hydra = read_hydra(weights)
     base = Path(base) if base is not None else find_base(weights)
@@ -169,9 +168,4 @@ def load_simlingo(src: str | Path, base: str | Path | None = None):
     cfg = BackboneConfig.from_dict({**cfg.to_dict(), "language": {**cfg.to_dict()["language"], "vocab_size": rows}})
     mapped = map_state_dict(read_weights(weights), cfg, lora_r=hydra["lora_r"], lora_alpha=hydra["lora_alpha"],
                             vocab_rows=rows)
-    model = SimLingoBackbone(cfg, tok)
-    check_against(model.state_dict(), mapped)
-    model.load_state_dict(mapped, strict=True)
-    if cfg.language.tie_word_embeddings:
-        model.vlm.tie_weights()
-    return model.eval().requires_grad_(False)
+    return cfg, tok, mapped

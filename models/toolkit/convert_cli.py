@@ -23,8 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _convert_simlingo(args: argparse.Namespace) -> int:
-    from bluevla.models.backbone import load_backbone_dir, save_backbone
-    from bluevla.models.simlingo import find_weights, load_simlingo
+    from bluevla.models.backbone import load_backbone_dir, load_simlingo, save_backbone
+    from bluevla.models.simlingo import find_weights
 
     if args.out.exists():
         raise ValueError(f"--out: {args.out} exists; choose a new folder")

@@ -12,8 +12,7 @@ import torch
 import torch.nn.functional as F
 from tokenizers import Tokenizer, models, pre_tokenizers
 
-from bluevla.models.backbone import load_backbone
-from bluevla.models.simlingo import load_simlingo
+from bluevla.models.backbone import load_backbone, load_simlingo
 from bluevla.service.cli import main
 
 C, V_HEADS, V_FFN, IMG, PATCH = 8, 2, 16, 28, 14  # InternViT: width, heads, MLP, tile side, patch → 2×2 patches
