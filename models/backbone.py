@@ -16,10 +16,12 @@ from tokenizers import Tokenizer
 from torch import nn
 from transformers import InternVLConfig, InternVLForConditionalGeneration, InternVLVisionConfig, Qwen2Config
 
-from bluevla.models.config import BackboneConfig, preset
-from bluevla.models.tokenizer import EOS, IMG_CONTEXT, TARGET_POINT, build_tokenizer, load_tokenizer
+from bluevla.models.config import PRESETS, BackboneConfig, preset
+from bluevla.models.tokenizer import DRIVE_CORPUS, EOS, IMG_CONTEXT, TARGET_POINT, build_tokenizer, load_tokenizer
 
 CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE = "bluevla_backbone.json", "model.safetensors", "tokenizer.json"
+WEIGHTS_ROOT = Path(__file__).parent / "weights"  # trained presets shipped in the package: weights/<name>/
+TOKENIZER_CORPORA = {"general": None, "drive": DRIVE_CORPUS}
 
 
 def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
@@ -45,6 +47,7 @@ def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
         rope_parameters={"rope_type": "default", "rope_theta": t.rope_theta},
         max_position_embeddings=t.max_position_embeddings,
         tie_word_embeddings=True,  # as Qwen2-0.5B
+        **({"head_dim": t.head_dim} if t.head_dim is not None else {}),
     )
     return InternVLConfig(
         vision_config=vision,
@@ -72,6 +75,7 @@ class SimLingoBackbone(nn.Module):
         self.image_token_id = tokenizer.token_to_id(IMG_CONTEXT)
         self.target_token_id = tokenizer.token_to_id(TARGET_POINT)
         self.eos_token_id = tokenizer.token_to_id(EOS)
+        self.source_dir: Path | None = None  # the directory it was loaded from (load_backbone_dir), if any
         self.vlm = InternVLForConditionalGeneration(_hf_config(cfg, self.image_token_id))
         d = cfg.language.hidden_size
         h1, h2 = cfg.target_point_hidden
@@ -122,8 +126,11 @@ class SimLingoBackbone(nn.Module):
 
 def build_backbone(cfg: BackboneConfig) -> SimLingoBackbone:
     """Random weights, a function of (cfg, cfg.seed) only."""
+    if cfg.tokenizer not in TOKENIZER_CORPORA:
+        raise ValueError(f"backbone config: tokenizer must be one of {sorted(TOKENIZER_CORPORA)}, "
+                         f"got {cfg.tokenizer!r}")
     torch.manual_seed(cfg.seed)
-    return SimLingoBackbone(cfg, build_tokenizer())
+    return SimLingoBackbone(cfg, build_tokenizer(corpus=TOKENIZER_CORPORA[cfg.tokenizer]))
 
 
 def save_backbone(model: SimLingoBackbone, directory: str | Path) -> Path:
@@ -157,14 +164,23 @@ def load_backbone_dir(directory: str | Path) -> SimLingoBackbone:
         raise ValueError(f"{directory / WEIGHTS_FILE}: weights do not match {CONFIG_FILE} "
                          f"(missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})")
     model.vlm.tie_weights()
+    model.source_dir = directory  # where it came from: a default gate shipped beside the weights is found here
     return model.eval().requires_grad_(False)
 
 
+def shipped_weights(name: str) -> Path | None:
+    """The package's trained weights for preset `name` (models/weights/<name>/), or None when none ship."""
+    directory = WEIGHTS_ROOT / name
+    return directory if (directory / WEIGHTS_FILE).is_file() else None
+
+
 def load_backbone(spec: str | Path, *, seed: int = 0) -> SimLingoBackbone:
-    """A preset name ("tiny", "simlingo-1b") or a directory written by `save_backbone`."""
+    """A preset name or a directory written by `save_backbone`. A preset whose trained weights ship in the package
+    (`drive`) loads them; the others (`tiny`, `simlingo-1b`) are built with random weights from `seed`."""
     path = Path(spec)
     if path.is_dir():
         return load_backbone_dir(path)
-    if str(spec) in ("tiny", "simlingo-1b"):
-        return build_backbone(preset(str(spec), seed=seed))
-    raise ValueError(f"backbone: {spec!r} is neither a preset (tiny, simlingo-1b) nor a directory")
+    if str(spec) in PRESETS:
+        shipped = shipped_weights(str(spec))
+        return load_backbone_dir(shipped) if shipped is not None else build_backbone(preset(str(spec), seed=seed))
+    raise ValueError(f"backbone: {spec!r} is neither a preset ({', '.join(PRESETS)}) nor a directory")

@@ -31,6 +31,7 @@ class LanguageConfig:
     num_kv_heads: int
     intermediate_size: int  # FFN width
     vocab_size: int  # embedding rows; ≥ the tokenizer's vocabulary
+    head_dim: int | None = None  # per attention head; None: hidden_size // num_heads (Qwen2's default)
     rms_norm_eps: float = 1e-6
     rope_theta: float = 1_000_000.0
     max_position_embeddings: int = 32768
@@ -42,12 +43,14 @@ class BackboneConfig:
     vision: VisionConfig
     language: LanguageConfig
     downsample_ratio: float = 0.5  # pixel shuffle: 1024 patches → 256 tokens per tile, 4× channels
-    tile_grid: tuple[int, int] = (2, 1)  # (cols, rows) for the 1024×512 camera; other aspects: see preprocess
+    camera_size: tuple[int, int] = (512, 1024)  # (H, W) of the camera frame the backbone expects (/v1/info)
+    tile_grid: tuple[int, int] = (2, 1)  # (cols, rows) of tiles for `camera_size`; other aspects: see preprocess
     crop_bottom_fraction: float = 4.8 / 16  # rows cut from the bottom of the camera image
     num_path_queries: int = 20  # path points ~1 m apart
     num_speed_queries: int = 10  # positions at 0.25 s steps
     target_point_hidden: tuple[int, int] = (256, 512)  # MLP 2→256→ReLU→512→ReLU→d
     max_new_tokens: int = 100  # language mode budget
+    tokenizer: str = "general"  # the corpus its BPE merges are learnt on: general | drive (models/tokenizer.py)
     seed: int = 0  # weights are a function of (config, seed)
 
     @property
@@ -70,7 +73,7 @@ class BackboneConfig:
             language = LanguageConfig(**data.pop("language"))
         except (KeyError, TypeError) as exc:
             raise ValueError(f"backbone config: {exc}") from exc
-        for key in ("tile_grid", "target_point_hidden"):
+        for key in ("camera_size", "tile_grid", "target_point_hidden"):
             if key in data:
                 data[key] = tuple(data[key])
         known = {f.name for f in dataclasses.fields(cls)}
@@ -102,7 +105,27 @@ TINY = BackboneConfig(
     ),
 )
 
-PRESETS: dict[str, BackboneConfig] = {c.name: c for c in (TINY, SIMLINGO_1B)}
+# The trained default (`bluevla train-backbone`; weights ship in models/weights/drive/): SimLingo's shape sized to
+# train from scratch on 2 CPU cores. Smaller than SimLingo where the budget needs it, and said so here:
+# - camera 192×384 (H×W) top-down highway-env render, no bottom crop (there is no bonnet in a top-down view);
+# - 2×1 tiles of 192 px, patch 16 → 12² patches → pixel shuffle 0.5 → 36 tokens per tile, 72 image tokens;
+# - InternViT-style tower of 2 layers × 192 wide; Qwen2 of 2 layers, hidden 896 (BLUE's gate input), 4 query and
+#   2 KV heads of 64 (Qwen2-0.5B: 14 and 2 of 64), FFN 512: a training step costs a third of tiny's LLM;
+# - the tokenizer's merges learnt on the expert's commentary (tokenizer.DRIVE_CORPUS), so a comment is ~15 tokens.
+DRIVE = BackboneConfig(
+    name="drive",
+    vision=VisionConfig(hidden_size=192, num_layers=2, num_heads=3, intermediate_size=768, image_size=192,
+                        patch_size=16),
+    language=LanguageConfig(
+        hidden_size=896, num_layers=2, num_heads=4, num_kv_heads=2, intermediate_size=512, vocab_size=512,
+        head_dim=64, max_position_embeddings=2048,
+    ),
+    camera_size=(192, 384),
+    crop_bottom_fraction=0.0,
+    tokenizer="drive",
+)
+
+PRESETS: dict[str, BackboneConfig] = {c.name: c for c in (TINY, SIMLINGO_1B, DRIVE)}
 
 
 def preset(name: str, *, seed: int = 0) -> BackboneConfig:
@@ -112,4 +135,4 @@ def preset(name: str, *, seed: int = 0) -> BackboneConfig:
     return dataclasses.replace(PRESETS[name], seed=seed)
 
 
-__all__ = ["BackboneConfig", "VisionConfig", "LanguageConfig", "PRESETS", "preset", "TINY", "SIMLINGO_1B"]
+__all__ = ["BackboneConfig", "VisionConfig", "LanguageConfig", "PRESETS", "preset", "TINY", "SIMLINGO_1B", "DRIVE"]

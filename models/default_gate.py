@@ -58,8 +58,10 @@ def calibration_hidden_states(model, n_frames: int, frames: list | None = None) 
     return np.stack([policy.infer(Frame(f.image, f.speed, f.target_points, mode="direct")).hidden for f in frames])
 
 
-def build_default_gate(hidden: np.ndarray, *, seed: int = 0, cache_dir: str | Path | None = None) -> OnnxGate:
-    """The seeded MLP as a checked ONNX file, threshold at the (1 − 20%) quantile of its p on `hidden`."""
+def build_default_gate(hidden: np.ndarray, *, seed: int = 0, cache_dir: str | Path | None = None,
+                       frames_source: dict | None = None) -> OnnxGate:
+    """The seeded MLP as a checked ONNX file, threshold at the (1 − 20%) quantile of its p on `hidden`.
+    `frames_source` says where the calibration frames came from (default: the synthetic frames)."""
     module = default_gate_module(hidden.shape[1], seed)
     with torch.no_grad():
         probs = module(torch.from_numpy(hidden.astype(np.float32))).numpy()
@@ -69,7 +71,7 @@ def build_default_gate(hidden: np.ndarray, *, seed: int = 0, cache_dir: str | Pa
         "untrained": True,
         "seed": seed,
         "calibration": {"frames": len(hidden), "target_activation": TARGET_ACTIVATION,
-                        "synthetic_seed": CALIBRATION_SEED,
+                        **(frames_source or {"synthetic_seed": CALIBRATION_SEED}),
                         "hidden_sha256": hashlib.sha256(hidden.astype(np.float32).tobytes()).hexdigest()},
     }
     directory = Path(cache_dir) if cache_dir else Path(tempfile.mkdtemp(prefix="bluevla-gate-"))
@@ -97,9 +99,16 @@ def backbone_fingerprint(model) -> str:
     return digest.hexdigest()
 
 
+SHIPPED_GATE_FILE = "default_gate.onnx"  # beside a trained backbone's weights: calibrated at training time
+
+
 def default_gate(model, *, seed: int = 0, n_frames: int = 16) -> OnnxGate:
-    """The default gate for `model`, from the cache when this backbone's was built before (calibration costs
-    one prefill per frame: seconds on `tiny`, minutes on `simlingo-1b`)."""
+    """The default gate for `model`: the one shipped beside its weights (threshold calibrated on its own simulator
+    frames when it was trained), else built and cached here (calibration on synthetic frames costs one prefill per
+    frame: seconds on `tiny`, minutes on `simlingo-1b`)."""
+    source_dir = getattr(model, "source_dir", None)
+    if seed == 0 and source_dir is not None and (Path(source_dir) / SHIPPED_GATE_FILE).is_file():
+        return load_onnx_gate(Path(source_dir) / SHIPPED_GATE_FILE)
     frames = calibration_frames(n_frames)
     digest = hashlib.sha256()  # the calibration input itself is part of the key: change the frames, lose the entry
     for f in frames:

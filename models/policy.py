@@ -34,8 +34,6 @@ from bluevla.models.types import (
     raise_if_cancelled,
 )
 
-CAMERA_SIZE = (512, 1024)  # (H, W) of SimLingo's front camera
-
 
 class _Stopwatch:
     def __init__(self) -> None:
@@ -172,7 +170,7 @@ class Policy:
 
     def warmup(self) -> None:
         """One frame through each branch, so the first real request does not pay for lazy initialisation."""
-        image = np.zeros((*CAMERA_SIZE, 3), dtype=np.uint8)
+        image = np.zeros((*self.cfg.camera_size, 3), dtype=np.uint8)
         tp = np.array([[5.0, 0.0], [10.0, 0.0]], dtype=np.float32)
         self.infer(Frame(image, 0.0, tp, mode="direct"))
         self.infer(Frame(image, 0.0, tp, mode="language"))
@@ -190,8 +188,8 @@ class Policy:
                     "tile": cfg.vision.image_size, "patch": cfg.vision.patch_size},
             language={"num_layers": cfg.language.num_layers, "vocab_size": cfg.language.vocab_size,
                       "intermediate_size": cfg.language.intermediate_size},
-            num_image_tokens=self.num_image_tokens,  # for the 1024×512 camera
-            image_size=CAMERA_SIZE,
+            num_image_tokens=self.num_image_tokens,  # for a frame of cfg.camera_size
+            image_size=tuple(cfg.camera_size),
             max_new_tokens=self.max_new_tokens,
             gate=self.gate.info(),
             version=__version__,

@@ -49,5 +49,5 @@ def prompt_embeddings(
     if int(image_slots.sum()) != image_tokens.shape[0]:
         raise ValueError(f"prompt has {int(image_slots.sum())} image slots for {image_tokens.shape[0]} image tokens")
     emb[image_slots] = image_tokens.to(emb.dtype)
-    emb[target_slots] = model.target_point_mlp(target_points.to(emb.dtype))  # (2, 2) → (2, d)
+    emb[target_slots] = model.target_point_mlp(target_points.to(emb.dtype)).to(emb.dtype)  # (2, 2) → (2, d)
     return emb

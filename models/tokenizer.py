@@ -42,6 +42,19 @@ No hazards are visible; the ego continues straight at the current speed.
 """
 
 
+# The `drive` preset's corpus: the privileged expert's commentary templates (clients/sim/expert.py) over the numbers
+# they take, plus the prompt, so that a comment is a few whole-word tokens and numbers up to 99 are one token each.
+DRIVE_CORPUS = "\n".join(
+    [f"user\nCurrent speed: {v}.{v % 10} m/s. Target waypoint: What should the ego do next?\nassistant"
+     for v in range(40)]
+    + [f"Keeping the lane at {v} m/s." for v in range(100)]
+    + [f"Slowing down for the bend at {v} m/s." for v in range(100)]
+    + [f"Waiting for a gap to change lanes at {v} m/s." for v in range(100)]
+    + [f"Slowing down for the car ahead, {d} m away." for d in range(100)]
+    + [f"Yielding to the crossing car, {d} m ahead." for d in range(100)]
+)
+
+
 def _byte_words(text: str) -> Counter[tuple[str, ...]]:
     pre = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
     words: Counter[tuple[str, ...]] = Counter()
@@ -81,10 +94,11 @@ def _learn_merges(words: Counter[tuple[str, ...]], max_merges: int) -> list[tupl
     return merges
 
 
-def build_tokenizer(max_merges: int = 640) -> Tokenizer:
-    """The project's tokenizer: 256 byte tokens, learnt merges, then the special tokens (ids are stable)."""
+def build_tokenizer(max_merges: int = 640, corpus: str | None = None) -> Tokenizer:
+    """The project's tokenizer: 256 byte tokens, learnt merges, then the special tokens (ids are stable).
+    `corpus`: the text the merges are learnt on (default: the general driving corpus above)."""
     alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
-    merges = _learn_merges(_byte_words(_CORPUS), max_merges)
+    merges = _learn_merges(_byte_words(_CORPUS if corpus is None else corpus), max_merges)
     vocab = {ch: i for i, ch in enumerate(alphabet)}
     for a, b in merges:
         vocab.setdefault(a + b, len(vocab))
