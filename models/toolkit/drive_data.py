@@ -1,0 +1,146 @@
+"""Expert data from `bluevla sim`'s own episode loop: the frames it would send, labelled by the privileged expert.
+
+Each job drives one route (scenario, episode = seed) with one traffic seed through `clients/sim/episode.py` (its
+rendering at the preset's camera size, target points, controller and outcome rules), with the privileged expert
+(`clients/sim/expert.py`) as the model. Per decision it records the frame, speed and target points sent, and the
+expert's clean labels: `route` (20 × ~1 m), `speed_wps` (10 × 0.25 s) and the commentary `text`.
+
+Covariate shift (DAgger-style): what is *executed* is sometimes perturbed — for 1–3 s at a time the route is shifted
+sideways by up to `lateral_m` and the speed waypoints scaled by up to ±`speed_frac` — while the label stays the
+expert's clean answer from the state the perturbation led to, so the model sees how to recover.
+
+Shards: one compressed npz per job (`<scenario>_s<seed>.npz`), arrays only (loaded with allow_pickle=False):
+images (n, H, W, 3) uint8, speed (n,), target_points (n, 2, 2), route (n, 20, 2), speed_wps (n, 10, 2) float32,
+text (n,) unicode, perturbed (n,) bool, frame (n,) int32; plus scalars scenario, seed, status.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Evaluation uses run seed 1000 and up (reports/, docs/simulator.md); training seeds must stay below this.
+EVAL_SEED_FLOOR = 1000
+SCENARIO_IDS = {"highway": 0, "merge": 1, "racetrack": 2, "exit": 3, "intersection": 4, "roundabout": 5}
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    start_prob: float = 0.05  # per decision: chance that a perturbation starts
+    min_steps: int = 5  # its length in decisions (5 Hz): 1 s ...
+    max_steps: int = 15  # ... to 3 s
+    lateral_m: float = 1.2  # largest sideways shift of the executed route, metres
+    speed_frac: float = 0.2  # largest relative change of the executed speed waypoints
+
+
+class PerturbedExpert:
+    """Wraps the expert: `infer` records its clean reply and returns a perturbed copy to be executed."""
+
+    def __init__(self, expert: Any, noise: NoiseConfig, rng: np.random.Generator) -> None:
+        self.expert, self.noise, self.rng = expert, noise, rng
+        self.rows: list[dict[str, Any]] = []
+        self._left, self._lateral, self._speed = 0, 0.0, 1.0
+
+    def begin(self, env: Any, plan: Any) -> None:
+        self.expert.begin(env, plan)
+
+    def infer(self, obs: dict) -> dict:
+        clean = self.expert.infer(obs)
+        n = self.noise
+        if self._left == 0 and self.rng.random() < n.start_prob:
+            self._left = int(self.rng.integers(n.min_steps, n.max_steps + 1))
+            self._lateral = float(self.rng.uniform(-n.lateral_m, n.lateral_m))
+            self._speed = float(1.0 + self.rng.uniform(-n.speed_frac, n.speed_frac))
+        self.rows.append({"image": obs["image"], "speed": float(obs["speed"]),
+                          "target_points": np.asarray(obs["target_points"], np.float32),
+                          "route": clean["route"], "speed_wps": clean["speed_wps"], "text": clean["text"],
+                          "perturbed": self._left > 0, "frame": int(obs["frame"])})
+        if self._left == 0:
+            return clean
+        self._left -= 1
+        route = clean["route"].copy()
+        route[:, 1] += self._lateral * np.linspace(0.3, 1.0, len(route))  # ramp in: the car drifts off, not jumps
+        return {**clean, "route": route, "speed_wps": clean["speed_wps"] * self._speed}
+
+
+def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, int], noise: dict[str, Any]) -> dict:
+    """Drive route `episode = seed` of `scenario` with traffic `seed`; write its shard; return a summary row."""
+    from bluevla.clients.sim.episode import run_episode
+    from bluevla.clients.sim.expert import Expert
+    from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
+
+    if seed >= EVAL_SEED_FLOOR:
+        raise ValueError(f"collect: training seed {seed} overlaps the evaluation seeds (>= {EVAL_SEED_FLOOR})")
+    sc = get_scenario(scenario)
+    episode = seed
+    driver = PerturbedExpert(Expert(), NoiseConfig(**noise),
+                             np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
+    env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6))
+    try:
+        out = run_episode(env, sc, episode, seed=seed, mode="direct", route_id=route_id(scenario, episode),
+                          infer=driver.infer, camera_hw=camera_hw, on_start=driver.begin, render=True)
+    finally:
+        env.close()
+    rows = driver.rows
+    path = Path(out_dir) / f"{scenario}_s{seed:03d}.npz"
+    np.savez_compressed(
+        path, images=np.stack([r["image"] for r in rows]),
+        speed=np.array([r["speed"] for r in rows], np.float32),
+        target_points=np.stack([r["target_points"] for r in rows]),
+        route=np.stack([r["route"] for r in rows]).astype(np.float32),
+        speed_wps=np.stack([r["speed_wps"] for r in rows]).astype(np.float32),
+        text=np.array([r["text"] for r in rows], dtype="<U96"),
+        perturbed=np.array([r["perturbed"] for r in rows]), frame=np.array([r["frame"] for r in rows], np.int32),
+        scenario=np.array(scenario), seed=np.array(seed), status=np.array(out.result.status))
+    return {"scenario": scenario, "seed": seed, "frames": len(rows), "status": out.result.status,
+            "perturbed": int(sum(r["perturbed"] for r in rows)), "shard": path.name}
+
+
+def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,
+            workers: int = 1, noise: NoiseConfig | None = None, progress: bool = True) -> dict[str, Any]:
+    """All (scenario, seed) jobs, `workers` processes at a time; writes `out_dir/collect.json` and returns it."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    noise_d = asdict(noise or NoiseConfig())
+    jobs = [(s, seed) for seed in seeds for s in scenarios]
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), unit="route", desc="collect", disable=not progress)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d) for s, seed in jobs]
+        for f in futures:
+            rows.append(f.result())
+            bar.update(1)
+            bar.set_postfix(frames=sum(r["frames"] for r in rows), refresh=False)
+    bar.close()
+    by_scenario = {s: {"routes": sum(r["scenario"] == s for r in rows),
+                       "frames": sum(r["frames"] for r in rows if r["scenario"] == s),
+                       "completed": sum(r["scenario"] == s and r["status"] == "Completed" for r in rows)}
+                   for s in scenarios}
+    summary = {"camera_hw": list(camera_hw), "seeds": [min(seeds), max(seeds)], "noise": noise_d,
+               "frames": sum(r["frames"] for r in rows), "scenarios": by_scenario, "jobs": rows}
+    (out_dir / "collect.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def load_shards(data_dir: str | Path) -> dict[str, np.ndarray]:
+    """All shards of a folder concatenated (sorted by name, so the order is fixed); `scenario` per row added."""
+    arrays: dict[str, list[np.ndarray]] = {}
+    for path in sorted(Path(data_dir).glob("*.npz")):
+        with np.load(path, allow_pickle=False) as z:
+            n = len(z["speed"])
+            for key in ("images", "speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
+                arrays.setdefault(key, []).append(z[key])
+            arrays.setdefault("scenario", []).append(np.full(n, str(z["scenario"]), dtype="<U16"))
+            arrays.setdefault("seed", []).append(np.full(n, int(z["seed"]), dtype=np.int32))
+    if not arrays:
+        raise FileNotFoundError(f"{data_dir}: no .npz shards (run `bluevla train-backbone collect` first)")
+    return {k: np.concatenate(v) for k, v in arrays.items()}
