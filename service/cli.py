@@ -16,12 +16,13 @@ COMMAND_MODULES = (
     "bluevla.models.toolkit.bench_cli",  # bench-model
     "bluevla.models.toolkit.gate_cli",  # gate import-blue | train | export | calibrate
     "bluevla.models.toolkit.analyze_cli",  # analyze results | impact
+    "bluevla.models.toolkit.drive_cli",  # train-backbone collect | train | eval-text
     "bluevla.clients.sim.cli",  # sim
     "bluevla.clients.loadtest.cli",  # loadtest
 )
 # The install extra each command needs (pyproject.toml); the base install is the client library alone.
 EXTRA_OF = {"serve": "serve", "bench-model": "toolkit", "gate": "toolkit", "analyze": "toolkit", "sim": "sim",
-            "loadtest": "loadtest"}
+            "train-backbone": "sim", "loadtest": "loadtest"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,115 @@
+"""One packed training pass that supervises both decoding modes of a backbone, as SimLingo trains.
+
+Per sample the decoder sees ONE sequence, with an attention mask and position ids that make every part see exactly
+what it sees at inference (policy.py, decoders.py):
+
+    [prompt (T) ; direct queries (30) ; commentary (L, EOS last) ; language queries (30)]
+    positions   0..T-1 ;   T..T+29    ;      T..T+L-1           ;      T+L..T+L+29
+
+- direct queries: the prompt and the earlier direct queries (the fused prefill's [prompt ; queries]);
+- commentary: the prompt and the earlier commentary, never the direct queries (the KV cache is cropped to the
+  prompt before generating); teacher-forced: the last prompt position and each token predict the next token;
+- language queries: the prompt, the whole commentary and the earlier language queries.
+
+So one pass gives the direct action, the language action and the commentary logits; the prompt is computed once.
+Rows of a batch are right-padded; a pad position attends only to itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from bluevla.models.prompt import prompt_embeddings
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training frame, tokenised."""
+
+    pixels: torch.Tensor  # (n_tiles, 3, S, S) normalised
+    prompt_ids: torch.Tensor  # (T,) int64, image tokens expanded
+    target_points: torch.Tensor  # (2, 2) ego frame metres
+    text_ids: torch.Tensor  # (L,) int64 commentary ids, EOS last
+    route: torch.Tensor  # (20, 2) ego frame metres
+    speed_wps: torch.Tensor  # (10, 2) ego frame metres
+
+
+@dataclass(frozen=True)
+class Losses:
+    total: torch.Tensor
+    direct_l1: float  # mean |route| + |speed_wps| error of the direct action, metres
+    language_l1: float  # the same after the teacher-forced commentary
+    text_ce: float  # commentary cross-entropy, nats per token
+    text_accuracy: float  # teacher-forced next-token accuracy on the commentary
+
+
+def layout(t: int, n_q: int, n_text: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions (n,) and the allowed-attention matrix (n, n) bool of one packed row (module docstring)."""
+    n = t + 2 * n_q + n_text
+    part = torch.cat([torch.zeros(t), torch.ones(n_q), torch.full((n_text,), 2), torch.full((n_q,), 3)]).long()
+    positions = torch.cat([torch.arange(t), t + torch.arange(n_q), t + torch.arange(n_text),
+                           t + n_text + torch.arange(n_q)])
+    idx = torch.arange(n)
+    causal = idx[:, None] >= idx[None, :]
+    same = part[:, None] == part[None, :]
+    sees_prompt = part[None, :] == 0
+    lang_sees_text = (part[:, None] == 3) & (part[None, :] == 2)
+    allowed = (causal & same) | sees_prompt | lang_sees_text
+    allowed &= causal | ~same  # within a part: causal (prompt columns are earlier than every later part)
+    return positions, allowed
+
+
+def _row_embeddings(model, s: Sample, image_tokens: torch.Tensor) -> torch.Tensor:
+    prompt = prompt_embeddings(model, s.prompt_ids, image_tokens, s.target_points)  # (T, d)
+    queries = model.action_queries.to(prompt.dtype)
+    return torch.cat([prompt, queries, model.embed_tokens(s.text_ids), queries])
+
+
+def packed_forward(model, samples: list[Sample]) -> tuple[list[torch.Tensor], torch.Tensor, list[tuple[int, int]]]:
+    """Decoder outputs (B, N, d) of the packed rows, plus each row's (T, L)."""
+    n_q = model.cfg.num_queries
+    pixels = torch.cat([s.pixels for s in samples])  # (B · n_tiles, 3, S, S)
+    image = model.image_features(pixels)  # (B · n_img, d)
+    per_row = image.shape[0] // len(samples)
+    rows, sizes = [], []
+    for i, s in enumerate(samples):
+        rows.append(_row_embeddings(model, s, image[i * per_row:(i + 1) * per_row]))
+        sizes.append((len(s.prompt_ids), len(s.text_ids)))
+    n_max = max(r.shape[0] for r in rows)
+    d = rows[0].shape[1]
+    embeds = rows[0].new_zeros(len(rows), n_max, d)
+    positions = torch.zeros(len(rows), n_max, dtype=torch.long)
+    mask = torch.eye(n_max, dtype=torch.bool).repeat(len(rows), 1, 1)  # pads attend to themselves
+    for i, (row, (t, n_text)) in enumerate(zip(rows, sizes)):
+        n = row.shape[0]
+        embeds[i, :n] = row
+        pos, allowed = layout(t, n_q, n_text)
+        positions[i, :n], mask[i, :n, :n] = pos, allowed
+    additive = torch.zeros(mask.shape, dtype=embeds.dtype).masked_fill(~mask, torch.finfo(embeds.dtype).min)
+    out = model.language_model(inputs_embeds=embeds, attention_mask=additive[:, None],
+                               position_ids=positions.to(embeds.device), use_cache=False)
+    return rows, out.last_hidden_state, sizes
+
+
+def losses(model, samples: list[Sample], text_weight: float = 1.0) -> Losses:
+    """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens."""
+    _, hidden, sizes = packed_forward(model, samples)
+    n_q = model.cfg.num_queries
+    l1_direct, l1_lang, logits_all, targets_all = [], [], [], []
+    for i, (s, (t, n_text)) in enumerate(zip(samples, sizes)):
+        h = hidden[i]
+        for queries, bucket in ((h[t:t + n_q], l1_direct), (h[t + n_q + n_text:t + 2 * n_q + n_text], l1_lang)):
+            route, speed_wps = model.action_from_queries(queries)
+            bucket.append(F.l1_loss(route, s.route) + F.l1_loss(speed_wps, s.speed_wps))
+        # predictors of the commentary: the last prompt position, then each commentary token but the last
+        predictors = torch.cat([h[t - 1:t], h[t + n_q:t + n_q + n_text - 1]])  # (L, d)
+        logits_all.append(model.logits(predictors))
+        targets_all.append(s.text_ids)
+    logits, targets = torch.cat(logits_all), torch.cat(targets_all)
+    ce = F.cross_entropy(logits.float(), targets)
+    direct, language = torch.stack(l1_direct).mean(), torch.stack(l1_lang).mean()
+    accuracy = float((logits.argmax(-1) == targets).float().mean())
+    return Losses(direct + language + text_weight * ce, direct.item(), language.item(), ce.item(), accuracy)

@@ -1,0 +1,94 @@
+"""`bluevla train-backbone collect | train | eval-text`: expert data from the simulator, training, commentary check.
+
+Registration only; torch, highway-env and the toolkit modules are imported inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _seeds(text: str) -> list[int]:
+    """"0-17" or "90,91,92" → a list of ints."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train-backbone", help="collect expert data on highway-env and train a backbone preset")
+    sub = p.add_subparsers(dest="action", metavar="ACTION")
+
+    c = sub.add_parser("collect", help="drive the sim's routes with the privileged expert and record shards")
+    c.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the .npz shards")
+    c.add_argument("--scenarios", default="highway,merge,racetrack", help="comma-separated [highway,merge,racetrack]")
+    c.add_argument("--seeds", type=_seeds, default=_seeds("0-17"),
+                   help="traffic seeds, e.g. 0-17 or 90,91 (each drives route episode = seed); < 1000 [0-17]")
+    c.add_argument("--backbone", default="drive", help="preset whose camera size is rendered [drive]")
+    c.add_argument("--workers", type=int, default=1, help="processes [1]")
+    c.add_argument("--no-progress", dest="progress", action="store_false")
+    c.set_defaults(func=_collect)
+
+    t = sub.add_parser("train", help="train a preset from scratch on shards and write a shippable directory")
+    t.add_argument("--data", type=Path, required=True, metavar="DIR", help="training shards")
+    t.add_argument("--val", type=Path, metavar="DIR", help="held-out shards (validation, gate calibration)")
+    t.add_argument("--out", type=Path, required=True, metavar="DIR", help="backbone directory to write")
+    t.add_argument("--backbone", default="drive", help="preset to train [drive]")
+    t.add_argument("--steps", type=int, default=200)
+    t.add_argument("--warmup", type=int, default=20, help="linear warm-up steps [20]")
+    t.add_argument("--batch-size", dest="batch_size", type=int, default=8)
+    t.add_argument("--lr", type=float, default=5e-4)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
+    t.add_argument("--log-every", dest="log_every", type=int, default=10)
+    t.add_argument("--json", type=Path, metavar="PATH", help="write the summary here")
+    t.add_argument("--no-progress", dest="progress", action="store_false")
+    t.set_defaults(func=_train)
+
+    e = sub.add_parser("eval-text", help="greedy commentary vs the expert's on held-out frames")
+    e.add_argument("--data", type=Path, required=True, metavar="DIR", help="held-out shards")
+    e.add_argument("--backbone", default="drive", help="preset or directory [drive]")
+    e.add_argument("--frames", type=int, default=200, help="evenly spaced frames [200]")
+    e.add_argument("--json", type=Path, metavar="PATH")
+    e.set_defaults(func=_eval_text)
+    p.set_defaults(func=lambda args: p.print_help() or 2)
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from bluevla.models.config import preset
+    from bluevla.models.toolkit.drive_data import collect
+
+    hw = preset(args.backbone).camera_size
+    summary = collect(args.scenarios.split(","), args.seeds, args.out, hw, workers=args.workers,
+                      progress=args.progress)
+    print(json.dumps({k: summary[k] for k in ("camera_hw", "seeds", "frames", "scenarios")}, indent=2))
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from bluevla.models.config import preset
+    from bluevla.models.toolkit.drive_ship import run_training
+    from bluevla.models.toolkit.drive_train import TrainConfig
+
+    c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
+                    warmup_steps=args.warmup)
+    summary = run_training(preset(args.backbone), args.data, args.val, args.out, c, log_path=args.log,
+                           summary_path=args.json, progress=args.progress)
+    print(json.dumps({k: summary.get(k) for k in ("first", "last", "validation", "gate", "weights_mb",
+                                                   "train_minutes")}, indent=2))
+    return 0
+
+
+def _eval_text(args: argparse.Namespace) -> int:
+    from bluevla.models.toolkit.drive_eval import commentary_accuracy
+
+    result = commentary_accuracy(args.backbone, args.data, args.frames)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if k != "examples"}, indent=2))
+    return 0

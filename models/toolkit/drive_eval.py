@@ -1,0 +1,50 @@
+"""Commentary quality on held-out simulator frames: the policy's greedy language-mode text vs the expert's.
+
+Token accuracy: position by position over the expert's tokens (EOS included), a missing token counts as wrong;
+exact match: the decoded text equals the expert's; plus how many answers end with EOS and their length in tokens.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def token_accuracy(predicted: list[int], expected: list[int]) -> float:
+    """Fraction of `expected` positions where `predicted` has the same token."""
+    hits = sum(p == e for p, e in zip(predicted, expected))
+    return hits / max(len(expected), 1)
+
+
+def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: int = 200) -> dict[str, Any]:
+    from bluevla.models import load_policy
+    from bluevla.models.tokenizer import EOS
+    from bluevla.models.toolkit.drive_data import load_shards
+    from bluevla.models.toolkit.drive_train import make_dataset
+    from bluevla.models.types import Frame
+
+    policy = load_policy(str(backbone), gate_kind="never")
+    tok, eos = policy.model.tokenizer, policy.model.eos_token_id
+    data = make_dataset(load_shards(data_dir))
+    idx = np.linspace(0, len(data) - 1, min(n_frames, len(data))).astype(int)
+    acc, exact, ends, lengths, examples = [], [], [], [], []
+    for i in idx:
+        frame = Frame(data.images[i], float(data.speed[i]), data.target_points[i].astype(np.float32), mode="language")
+        out = policy.infer(frame)
+        expected_text = str(data.text[i])
+        expected = tok.encode(expected_text + EOS, add_special_tokens=False).ids
+        predicted = tok.encode((out.text or "") + (EOS if out.generated_tokens and out.text is not None else ""),
+                               add_special_tokens=False).ids
+        ended = out.generated_tokens < policy.max_new_tokens or predicted[-1:] == [eos]
+        acc.append(token_accuracy(predicted if ended else predicted[:-1], expected))
+        exact.append((out.text or "").strip() == expected_text)
+        ends.append(ended)
+        lengths.append(out.generated_tokens)
+        if len(examples) < 12:
+            examples.append({"scenario": str(data.scenario[i]), "expert": expected_text, "model": out.text})
+    return {"backbone": str(backbone), "data": str(data_dir), "frames": len(idx),
+            "token_accuracy": float(np.mean(acc)), "exact_match": float(np.mean(exact)),
+            "ends_with_eos": float(np.mean(ends)), "tokens_mean": float(np.mean(lengths)),
+            "tokens_max": int(np.max(lengths)), "examples": examples}

@@ -1,0 +1,63 @@
+"""From expert shards to a shippable backbone directory: train, save in fp16, calibrate its default gate.
+
+The directory (e.g. models/weights/drive/) holds what `load_backbone` reads — bluevla_backbone.json,
+model.safetensors (fp16 on disk, fp32 in memory), tokenizer.json — and default_gate.onnx/.json: BLUE's gate shape,
+untrained, its threshold set so that 20 % of this backbone's own held-out simulator frames take language.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bluevla.models.backbone import load_backbone_dir, save_backbone
+from bluevla.models.config import BackboneConfig
+from bluevla.models.toolkit.drive_data import load_shards
+from bluevla.models.toolkit.drive_train import Dataset, TrainConfig, make_dataset, train
+
+GATE_CALIBRATION_FRAMES = 96
+
+
+def calibrate_shipped_gate(out_dir: Path, val: Dataset, n_frames: int = GATE_CALIBRATION_FRAMES) -> dict[str, Any]:
+    """Hidden states of the saved backbone on `n_frames` evenly spaced held-out frames → default_gate.onnx there."""
+    from bluevla.models.default_gate import _NoGate, build_default_gate
+    from bluevla.models.policy import Policy
+    from bluevla.models.types import Frame
+
+    policy = Policy(load_backbone_dir(out_dir), _NoGate())
+    idx = np.linspace(0, len(val) - 1, min(n_frames, len(val))).astype(int)
+    hidden = np.stack([policy.infer(Frame(val.images[i], float(val.speed[i]), val.target_points[i].astype(np.float32),
+                                          mode="direct")).hidden for i in idx])
+    source = {"frames_from": "bluevla sim frames of the expert's held-out routes (train-backbone collect)",
+              "scenarios": sorted(set(map(str, val.scenario[idx]))),
+              "seeds": sorted({int(s) for s in val.seed[idx]})}
+    gate = build_default_gate(hidden, cache_dir=out_dir, frames_source=source)
+    return {"threshold": gate.threshold, "frames": len(idx), "sha256": gate.sha256}
+
+
+def run_training(cfg: BackboneConfig, data_dir: Path, val_dir: Path | None, out_dir: Path, c: TrainConfig, *,
+                 log_path: Path | None = None, summary_path: Path | None = None,
+                 progress: bool = True) -> dict[str, Any]:
+    """Train on `data_dir`'s shards (held out: `val_dir`'s, or seeds >= c.val_seeds_from), ship into `out_dir`."""
+    data = make_dataset(load_shards(data_dir))
+    if val_dir is not None:
+        train_set, val = data, make_dataset(load_shards(val_dir))
+    else:
+        from bluevla.models.toolkit.drive_train import split
+
+        train_set, val = split(data, c.val_seeds_from)
+    model, summary = train(cfg, train_set, c, log_path=log_path, val=val, progress=progress)
+    out_dir = Path(out_dir)
+    half = copy.deepcopy(model).half()
+    save_backbone(half, out_dir)
+    summary["weights_mb"] = round((out_dir / "model.safetensors").stat().st_size / 2**20, 2)
+    summary["gate"] = calibrate_shipped_gate(out_dir, val) if len(val) else None
+    summary["val_frames"] = len(val)
+    summary["train_scenarios"] = {str(s): int((train_set.scenario == s).sum()) for s in np.unique(train_set.scenario)}
+    if summary_path is not None:
+        Path(summary_path).write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

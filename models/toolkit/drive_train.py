@@ -1,0 +1,184 @@
+"""Training a backbone from scratch on expert data, as SimLingo trains: both modes' actions and the commentary.
+
+Each step packs a batch (drive_batch.py): L1 on `route` and `speed_wps` of the direct action (right after the
+prompt) and of the language action (after the teacher-forced commentary), plus cross-entropy on the commentary.
+Everything random comes from `TrainConfig.seed` (weights, batch order), so one command reproduces the weights on
+one machine. Frames go through the serving preprocessing (`models/preprocess.py`) and prompt builder unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bluevla.models.backbone import SimLingoBackbone, build_backbone
+from bluevla.models.config import BackboneConfig
+from bluevla.models.preprocess import preprocess
+from bluevla.models.prompt import PromptBuilder
+from bluevla.models.tokenizer import EOS
+from bluevla.models.toolkit.drive_batch import Losses, Sample, losses
+
+STUCK_SPEED_M_S = 1.0  # frames of an expert stopped for a "bend" (its rare blocked routes) teach nothing good
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    batch_size: int = 16
+    lr: float = 5e-4  # AdamW peak, after `warmup_steps` of linear warm-up, cosine to `lr * final_lr_frac`
+    warmup_steps: int = 100
+    final_lr_frac: float = 0.05
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    text_weight: float = 1.0  # commentary cross-entropy weight (the L1 terms weigh 1 each)
+    val_seeds_from: int = 50  # shards with seed >= this are held out (validation, gate calibration, text eval)
+    log_every: int = 25
+    seed: int = 0
+    bf16_autocast: bool = True  # CPU autocast: AMX/AVX-512 bf16 matmuls, ~2× faster here; weights stay fp32
+
+
+@dataclass
+class Dataset:
+    """Frames in memory: uint8 images and float targets, plus commentary strings."""
+
+    images: np.ndarray  # (n, H, W, 3) uint8
+    speed: np.ndarray  # (n,)
+    target_points: np.ndarray  # (n, 2, 2)
+    route: np.ndarray  # (n, 20, 2)
+    speed_wps: np.ndarray  # (n, 10, 2)
+    text: np.ndarray  # (n,) str
+    scenario: np.ndarray  # (n,) str
+    seed: np.ndarray  # (n,)
+
+    def __len__(self) -> int:
+        return len(self.speed)
+
+    def subset(self, keep: np.ndarray) -> Dataset:
+        return Dataset(**{k: v[keep] for k, v in self.__dict__.items()})
+
+
+def make_dataset(arrays: dict[str, np.ndarray]) -> Dataset:
+    data = Dataset(**{k: arrays[k] for k in Dataset.__dataclass_fields__})
+    stuck = (data.speed < STUCK_SPEED_M_S) & (np.char.find(data.text.astype(str), "bend") >= 0)
+    return data.subset(~stuck)
+
+
+def split(data: Dataset, val_seeds_from: int) -> tuple[Dataset, Dataset]:
+    val = data.seed >= val_seeds_from
+    return data.subset(~val), data.subset(val)
+
+
+class SampleMaker:
+    """Dataset rows → tokenised `Sample`s, exactly as the policy would build the prompt for that frame."""
+
+    def __init__(self, model: SimLingoBackbone):
+        self.model, self.cfg = model, model.cfg
+        self.prompts = PromptBuilder(model.tokenizer)
+        self._text_cache: dict[str, torch.Tensor] = {}
+
+    def text_ids(self, text: str) -> torch.Tensor:
+        ids = self._text_cache.get(text)
+        if ids is None:
+            ids = self.model.tokenizer.encode(text + EOS, add_special_tokens=False).ids
+            ids = self._text_cache[text] = torch.tensor(ids, dtype=torch.long)
+        return ids
+
+    def __call__(self, data: Dataset, i: int) -> Sample:
+        cfg = self.cfg
+        tiles = preprocess(data.images[i], tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
+                           crop_bottom_fraction=cfg.crop_bottom_fraction)
+        return Sample(
+            pixels=torch.from_numpy(tiles.pixels),
+            prompt_ids=self.prompts.ids(float(data.speed[i]), len(tiles.pixels) * cfg.tokens_per_tile),
+            target_points=torch.from_numpy(np.asarray(data.target_points[i], np.float32)),
+            text_ids=self.text_ids(str(data.text[i])),
+            route=torch.from_numpy(np.asarray(data.route[i], np.float32)),
+            speed_wps=torch.from_numpy(np.asarray(data.speed_wps[i], np.float32)),
+        )
+
+
+def lr_at(step: int, c: TrainConfig) -> float:
+    if step < c.warmup_steps:
+        return c.lr * (step + 1) / c.warmup_steps
+    t = (step - c.warmup_steps) / max(c.steps - c.warmup_steps, 1)
+    return c.lr * (c.final_lr_frac + (1 - c.final_lr_frac) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def _row(step: int, loss: Losses, lr: float, started: float) -> dict[str, Any]:
+    return {"step": step, "loss": float(loss.total), "direct_l1": loss.direct_l1, "language_l1": loss.language_l1,
+            "text_ce": loss.text_ce, "text_accuracy": loss.text_accuracy, "lr": lr,
+            "elapsed_s": round(time.perf_counter() - started, 1)}
+
+
+@torch.no_grad()
+def evaluate(model: SimLingoBackbone, make: SampleMaker, data: Dataset, n: int, batch_size: int) -> dict[str, float]:
+    """Teacher-forced losses on up to `n` evenly spaced frames of `data` (mean over batches)."""
+    model.eval()
+    idx = np.linspace(0, len(data) - 1, min(n, len(data))).astype(int)
+    rows = []
+    for k in range(0, len(idx), batch_size):
+        loss = losses(model, [make(data, int(i)) for i in idx[k:k + batch_size]])
+        rows.append([float(loss.total), loss.direct_l1, loss.language_l1, loss.text_ce, loss.text_accuracy])
+    model.train()
+    mean = np.mean(rows, axis=0)
+    return dict(zip(("loss", "direct_l1", "language_l1", "text_ce", "text_accuracy"), map(float, mean)))
+
+
+def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path | None = None,
+          val: Dataset | None = None, progress: bool = True) -> tuple[SimLingoBackbone, dict[str, Any]]:
+    """Train a fresh backbone of `cfg` (weights seeded by `c.seed`) for `c.steps` steps; returns it and a summary."""
+    from tqdm import tqdm
+
+    torch.manual_seed(c.seed)
+    model = build_backbone(dataclasses.replace(cfg, seed=c.seed))
+    model.train().requires_grad_(True)
+    make = SampleMaker(model)
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
+    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=c.lr, betas=(0.9, 0.95))
+    rng = np.random.default_rng(c.seed)
+    order = np.concatenate([rng.permutation(len(data)) for _ in range(c.steps * c.batch_size // len(data) + 1)])
+    log = log_path.open("w") if log_path is not None else None
+    started = time.perf_counter()
+    first = last = None
+    bar = tqdm(range(c.steps), unit="step", desc="train-backbone", disable=not progress)
+    try:
+        for step in bar:
+            lr = lr_at(step, c)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            batch = order[step * c.batch_size:(step + 1) * c.batch_size]
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=c.bf16_autocast):
+                loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
+            opt.step()
+            row = _row(step, loss, lr, started)
+            first = first or row
+            last = row
+            bar.set_postfix(loss=f"{row['loss']:.2f}", direct=f"{loss.direct_l1:.2f}", lang=f"{loss.language_l1:.2f}",
+                            ce=f"{loss.text_ce:.2f}", refresh=False)
+            if log is not None and (step % c.log_every == 0 or step == c.steps - 1):
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    model.eval().requires_grad_(False)
+    summary = {"config": asdict(c), "train_frames": len(data), "first": first, "last": last,
+               "train_minutes": round((time.perf_counter() - started) / 60, 2)}
+    if val is not None and len(val):
+        summary["validation"] = evaluate(model, make, val, 256, c.batch_size)
+    model.eval().requires_grad_(False)
+    return model, summary

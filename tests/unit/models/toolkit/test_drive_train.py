@@ -1,0 +1,98 @@
+"""Backbone training on a tiny generated dataset: the packed pass matches inference, the loss falls, shards load."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from bluevla.models.backbone import build_backbone
+from bluevla.models.config import DRIVE, LanguageConfig, VisionConfig
+from bluevla.models.default_gate import _NoGate
+from bluevla.models.policy import Policy
+from bluevla.models.prefill import forward, fused_prefill, queries_after
+from bluevla.models.toolkit.drive_batch import layout, packed_forward
+from bluevla.models.toolkit.drive_data import load_shards
+from bluevla.models.toolkit.drive_eval import token_accuracy
+from bluevla.models.toolkit.drive_train import Dataset, SampleMaker, TrainConfig, make_dataset, train
+from bluevla.models.types import Frame
+
+# The drive preset's layout (2×1 tiles, top-down camera, drive tokenizer), shrunk to train in seconds.
+SMALL = dataclasses.replace(
+    DRIVE, name="drive-test", camera_size=(32, 64),
+    vision=VisionConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, image_size=32, patch_size=8),
+    language=LanguageConfig(hidden_size=64, num_layers=1, num_heads=2, num_kv_heads=1, intermediate_size=128,
+                            vocab_size=512, head_dim=32, max_position_embeddings=512))
+TEXTS = ("Keeping the lane at 20 m/s.", "Slowing down for the car ahead, 12 m away.")
+
+
+def toy_dataset(n: int = 48, seed: int = 0) -> Dataset:
+    """Frames whose targets follow from what is drawn: a bright block ahead means slow down (and say so)."""
+    rng = np.random.default_rng(seed)
+    images = np.zeros((n, 32, 64, 3), np.uint8)
+    blocked = rng.random(n) < 0.5
+    images[blocked, 12:20, 40:48] = 255
+    speed = rng.uniform(5, 25, n).astype(np.float32)
+    steps = np.where(blocked, 0.5, 1.5)[:, None, None] * np.ones((n, 10, 2)) * [1.0, 0.0]
+    route = np.cumsum(np.ones((n, 20, 2)) * [1.0, 0.0], axis=1)
+    tp = np.tile(np.array([[10.0, 0.0], [30.0, 0.0]], np.float32), (n, 1, 1))
+    text = np.array([TEXTS[int(b)] for b in blocked])
+    return Dataset(images, speed, tp, route.astype(np.float32), np.cumsum(steps, 1).astype(np.float32), text,
+                   np.full(n, "toy"), np.zeros(n, np.int32))
+
+
+def test_layout_lets_the_commentary_see_the_prompt_but_not_the_direct_queries():
+    positions, allowed = layout(t=3, n_q=2, n_text=2)
+    assert positions.tolist() == [0, 1, 2, 3, 4, 3, 4, 5, 6]  # the commentary starts where the queries did
+    text_row, lang_query = 5, 7
+    assert allowed[text_row, :3].all() and not allowed[text_row, 3:5].any()
+    assert allowed[lang_query, :3].all() and allowed[lang_query, 5:7].all() and not allowed[lang_query, 3:5].any()
+    assert not allowed[0, 1]  # the prompt stays causal
+
+
+def test_packed_pass_equals_the_inference_path():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(2)
+    sample = SampleMaker(model)(data, 1)
+    policy = Policy(model, _NoGate())
+    inputs = policy._inputs(Frame(data.images[1], float(data.speed[1]), data.target_points[1], mode="direct"))
+    with torch.no_grad():
+        pre = fused_prefill(model, policy._embed(inputs))
+        _, hidden, [(t, n_text)] = packed_forward(model, [sample])
+        pre.cache.crop(-model.cfg.num_queries)
+        text_hidden = forward(model, model.embed_tokens(sample.text_ids[:-1]), pre.cache)
+        lang_queries = queries_after(model, model.embed_tokens(sample.text_ids[-1:]), pre.cache)
+    q = model.cfg.num_queries
+    assert torch.allclose(hidden[0, t:t + q], pre.query_hidden, atol=1e-5)
+    assert torch.allclose(hidden[0, t + q:t + q + n_text - 1], text_hidden, atol=1e-5)
+    assert torch.allclose(hidden[0, t + q + n_text:t + 2 * q + n_text], lang_queries, atol=1e-5)
+
+
+def test_a_few_steps_make_every_loss_fall():
+    data = toy_dataset()
+    config = TrainConfig(steps=25, batch_size=8, lr=3e-3, warmup_steps=3, seed=0, bf16_autocast=False)
+    _, summary = train(SMALL, data, config, progress=False, val=data)
+    first, val = summary["first"], summary["validation"]
+    assert val["direct_l1"] < 0.5 * first["direct_l1"]
+    assert val["language_l1"] < 0.5 * first["language_l1"]
+    assert val["text_ce"] < 0.7 * first["text_ce"]
+
+
+def test_shards_load_back_without_pickle_and_stuck_frames_are_dropped(tmp_path):
+    data = toy_dataset(6)
+    text = data.text.copy()
+    text[0] = "Slowing down for the bend at 0 m/s."
+    speed = data.speed.copy()
+    speed[0] = 0.0
+    np.savez_compressed(tmp_path / "toy_s000.npz", images=data.images, speed=speed, target_points=data.target_points,
+                        route=data.route, speed_wps=data.speed_wps, text=text, perturbed=np.zeros(6, bool),
+                        frame=np.arange(6), scenario=np.array("highway"), seed=np.array(3))
+    loaded = make_dataset(load_shards(tmp_path))
+    assert len(loaded) == 5 and set(loaded.scenario) == {"highway"} and set(loaded.seed) == {3}
+
+
+def test_token_accuracy_counts_missing_tokens_as_wrong():
+    assert token_accuracy([1, 2, 3], [1, 2, 3]) == 1.0
+    assert token_accuracy([1, 9], [1, 2, 3, 4]) == 0.25
