@@ -25,7 +25,7 @@ BENCH_ORDER: tuple[Mode, ...] = ("direct", "language", "gate")
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-model", help="benchmark the policy in-process: modes × strategies on the same frames")
-    p.add_argument("--backbone", default="tiny", help="preset (tiny, simlingo-1b) or a backbone directory")
+    p.add_argument("--backbone", default="tiny", help="preset (tiny, simlingo-1b, drive) or a backbone directory")
     p.add_argument("--gate", default=None, help="gate .onnx (default: the embedded untrained gate)")
     p.add_argument("--threshold", type=float, default=None)
     p.add_argument("--frames", type=int, default=3, help="frames per (strategy, mode)")
@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     policy = load_policy(args.backbone, args.gate, args.threshold, max_new_tokens=args.max_new_tokens)
     load_s = time.perf_counter() - t0
-    frames = synthetic_frames(args.frames + args.warmup, seed=args.seed)
+    frames = synthetic_frames(args.frames + args.warmup, seed=args.seed, image_size=tuple(policy.cfg.camera_size))
     warm, timed = frames[: args.warmup], frames[args.warmup :]
     # both strategies over the same backbone and gate
     policies = {"fused": policy, "reference": ReferencePolicy(policy.model, policy.gate,
