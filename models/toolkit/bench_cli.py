@@ -9,6 +9,7 @@ and the KV cache save). Ratios come from one run on the same frames, so machine 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -94,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "backbone": policy.cfg.name,
         "parameters": policy.info().parameters,
-        "gate": policy.gate.info(),
+        "gate": dataclasses.asdict(policy.gate.info()),  # a dataclass: JSON needs the dict
         "frames": len(timed),
         "max_new_tokens": policy.max_new_tokens,
         "load_seconds": load_s,

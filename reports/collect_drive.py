@@ -1,0 +1,52 @@
+"""Collect the runs of measure_drive.sh into reports/drive_model.json (usage: python collect_drive.py OUT_DIR).
+
+Per scenario and mode: success rate, driving score and route completion (from each run's results.json, as
+`bluevla analyze results` computes them), language-activation ratio and latency; the expert and lane keeper from
+reports/sim_fairness.json (same run seed, its first N routes); commentary accuracy (eval_text.json) and bench-model
+latencies (bench.json) when present in OUT_DIR; per route, the routes where direct and language outcomes differ.
+"""
+
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+out = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/drive_eval")
+here = Path(__file__).parent
+fair = json.loads((here / "sim_fairness.json").read_text())["scenarios"]
+table: dict = {}
+per_route: dict = {}
+for summary_path in sorted(out.glob("*/summary.json")):
+    summary = json.loads(summary_path.read_text())
+    records = json.loads((summary_path.parent / "results.json").read_text())["_checkpoint"]["records"]
+    completion = [r["scores"]["score_route"] for r in records]
+    scenario, mode = summary["scenario"], summary["mode"]
+    table.setdefault(scenario, {})[mode] = {
+        "success_rate": summary["success_rate"], "driving_score": summary["driving_score"],
+        "route_completion": sum(completion) / len(completion), "episodes": len(records), "seed": summary["seed"],
+        "statuses": dict(Counter(r["status"] for r in records)),
+        "activation_ratio": summary["activation_ratio"], "client_latency_ms": summary["client_latency_ms"],
+        "server_latency_ms": summary["server_latency_ms"],  # the policy alone; client = + queue behind 3 sims
+    }
+    for r in records:
+        per_route.setdefault(scenario, {}).setdefault(r["route_id"], {})[mode] = r["status"]
+for scenario, row in table.items():
+    for policy in ("expert", "lane-keeper"):
+        if policy in fair.get(scenario, {}):
+            row[policy] = {k: fair[scenario][policy][k] for k in ("success_rate", "driving_score", "episodes")}
+differs = {s: [rid for rid, m in routes.items() if "direct" in m and "language" in m and m["direct"] != m["language"]]
+           for s, routes in per_route.items()}
+report = {
+    "command": "OUT=/tmp/drive_eval sh reports/measure_drive.sh && python reports/collect_drive.py /tmp/drive_eval",
+    "notes": "drive preset (models/weights/drive) served by bluevla serve; run seed 1000 (reset seeds 1000000 + "
+             "episode), disjoint from the training seeds 0-17 and held-out shards 90-92. expert / lane-keeper rows "
+             "are reports/sim_fairness.json (30 routes, same seed).",
+    "scenarios": table,
+    "routes_where_direct_and_language_differ": differs,
+}
+for name in ("eval_text.json", "bench.json"):
+    if (out / name).is_file():
+        report[name.removesuffix(".json")] = json.loads((out / name).read_text())
+(here / "drive_model.json").write_text(json.dumps(report, indent=2) + "\n")
+for scenario, row in table.items():
+    print(scenario, {m: f"SR {100 * r['success_rate']:.0f}% of {r['episodes']}" for m, r in row.items()})
