@@ -6,7 +6,7 @@
 #                     --build-arg BASE_IMAGE=nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04 \
 #                     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 .
 #   Ray nodes:      add --build-arg EXTRAS="[ray]" (deploy/ is copied into /app either way)
-#   Run:            docker run -p 8000:8000 bluevla:cpu                       # tiny backbone + default gate
+#   Run:            docker run -p 8000:8000 bluevla:cpu                       # drive backbone + its default gate
 #                   docker run -p 8000:8000 -v /srv/bluevla:/models:ro \
 #                     -e BLUEVLA_BACKBONE=/models/simlingo-1b -e BLUEVLA_GATE=/models/gate.onnx bluevla:cuda
 ARG BASE_IMAGE=python:3.11-slim-bookworm
@@ -32,8 +32,8 @@ COPY models models
 COPY service service
 COPY clients clients
 RUN pip install ".${EXTRAS}"
-# The embedded default must load in the image as built: tiny backbone + default gate, one frame per branch.
-RUN HF_HUB_OFFLINE=1 python -c "from bluevla.models import load_policy; load_policy(backbone='tiny').warmup()"
+# The default must load in the image as built: the trained drive backbone + its shipped gate, one frame per branch.
+RUN HF_HUB_OFFLINE=1 python -c "from bluevla.models import load_policy; load_policy(backbone='drive').warmup()"
 
 # ---- runtime: the venv, a non-root user, the model volume --------------------------------------------------------
 FROM ${BASE_IMAGE} AS runtime
@@ -53,7 +53,7 @@ ENV PATH=/opt/bluevla/bin:$PATH \
     HF_HUB_OFFLINE=1 \
     BLUEVLA_HOST=0.0.0.0 \
     BLUEVLA_PORT=8000 \
-    BLUEVLA_BACKBONE=tiny
+    BLUEVLA_BACKBONE=drive
 VOLUME ["/models", "/data"]
 USER bluevla
 WORKDIR /app

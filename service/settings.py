@@ -15,7 +15,7 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="BLUEVLA_", frozen=True, extra="forbid")
 
     # the policy (passed to models.load_policy)
-    backbone: str = "tiny"  # preset name (tiny | simlingo-1b) or a saved backbone directory
+    backbone: str = "drive"  # preset (drive: trained, shipped; tiny | simlingo-1b: random) or a backbone directory
     gate: str | None = None  # gate .onnx file; None: the backbone's default gate
     # mlp/random: language iff p >= threshold; kinematic kinds: the feature threshold, in the feature's units
     threshold: float | None = None

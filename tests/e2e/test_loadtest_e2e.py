@@ -43,7 +43,9 @@ def frame_counts(base: str) -> dict[str, float]:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     log = tmp_path_factory.mktemp("serve-loadtest") / "serve.log"
-    with serve_process(["serve", "--gate-kind", "speed", "--log-level", "warning"], log) as (base, _, _):
+    # tiny, not the default: see test_serve_process.py
+    args = ["serve", "--backbone", "tiny", "--gate-kind", "speed", "--log-level", "warning"]
+    with serve_process(args, log) as (base, _, _):
         yield base
 
 

@@ -40,7 +40,10 @@ def server(tmp_path_factory):
     """(base URL, readiness statuses seen while starting, process). Settings come from flags and BLUEVLA_*."""
     log = tmp_path_factory.mktemp("serve") / "serve.log"
     env = {"BLUEVLA_QUEUE_SIZE": "3", "BLUEVLA_MAX_BODY_BYTES": str(LIMIT)}
-    with serve_process(["serve", "--log-level", "warning"], log, env=env, ready_timeout_s=240) as (base, proc, seen):
+    # tiny, not the default: these tests need its slow 100-token language frames (the default is tested in
+    # tests/service/test_settings.py and test_base_install.py)
+    args = ["serve", "--backbone", "tiny", "--log-level", "warning"]
+    with serve_process(args, log, env=env, ready_timeout_s=240) as (base, proc, seen):
         yield base, seen, proc
 
 

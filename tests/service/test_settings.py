@@ -23,7 +23,7 @@ def test_flags_override_environment_which_overrides_defaults(monkeypatch, tmp_pa
     monkeypatch.setenv("BLUEVLA_RECORD", str(tmp_path))
     s = settings_from_args(_parse(["--port", "9200", "--gate-kind", "speed", "--threshold", "0.3"]))
     assert (s.port, s.queue_size, s.record, s.gate_kind, s.threshold) == (9200, 5, tmp_path, "speed", 0.3)
-    assert (s.host, s.backbone, s.max_body_bytes) == ("127.0.0.1", "tiny", 8 * 1024 * 1024)
+    assert (s.host, s.backbone, s.max_body_bytes) == ("127.0.0.1", "drive", 8 * 1024 * 1024)
     with pytest.raises(ValidationError):
         s.port = 1  # frozen: one settings object per process
 

@@ -114,7 +114,7 @@ def test_image_runs_bluevla_serve_as_a_non_root_user(routes: _Routes) -> None:
     assert {k.removeprefix("BLUEVLA_").lower() for k in env} <= _fields()
     settings = _settings_from(env, entry[2:] + cmd)  # the CLI accepts the entry command; env reaches Settings
     exposed = [int(a.split("/")[0]) for w, a in runtime if w == "EXPOSE"]
-    assert exposed == [settings.port] and settings.host == "0.0.0.0" and settings.backbone == "tiny"
+    assert exposed == [settings.port] and settings.host == "0.0.0.0" and settings.backbone == "drive"
     health = next(a for w, a in runtime if w == "HEALTHCHECK")
     assert "/healthz" in health and "/healthz" in routes
     assert any(w == "VOLUME" and "/models" in a for w, a in runtime)
