@@ -194,7 +194,8 @@ def shipped_weights(name: str) -> Path | None:
 def load_backbone(spec: str | Path, *, seed: int = 0) -> SimLingoBackbone:
     """A preset name, a directory written by `save_backbone`, or SimLingo's release (its run folder, checkpoint
     folder or `pytorch_model.pt`: converted in memory, see models/simlingo.py). A preset whose trained weights ship
-    in the package (`drive`) loads them; the others (`tiny`, `simlingo-1b`) are built with random weights from `seed`."""
+    in the package (`drive`) loads them; the others (`tiny`, `simlingo-1b`) are built with random weights from
+    `seed`."""
     path = Path(spec)
     if path.exists() and not (path / CONFIG_FILE).is_file():
         from bluevla.models.simlingo import is_simlingo
