@@ -28,7 +28,8 @@ def _outstanding(base: str) -> float:
 
 
 def test_sigterm_drains_accepted_frames_and_exits_zero(tmp_path):
-    args = ["serve", "--queue-size", "8", "--drain-timeout-s", "60", "--log-level", "info"]
+    # tiny: its 100-token language frames keep the queue full long enough to send SIGTERM into it
+    args = ["serve", "--backbone", "tiny", "--queue-size", "8", "--drain-timeout-s", "60", "--log-level", "info"]
     with serve_process(args, tmp_path / "serve.log") as (base, proc, _):
         replies: list[httpx.Response] = []
 

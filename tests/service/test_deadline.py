@@ -17,14 +17,7 @@ from bluevla.service.settings import Settings
 from bluevla.service.transport import start_deadline
 from bluevla.service.worker import DeadlineExceeded, InferenceWorker, Job
 
-from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, value, wait_ready
-
-
-def _until(predicate, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "condition never held"
-        time.sleep(0.01)
+from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, until, value, wait_ready
 
 
 def test_a_queued_frame_past_its_deadline_is_answered_then_and_never_runs(tiny_policy, frame):
@@ -42,7 +35,7 @@ def test_a_queued_frame_past_its_deadline_is_answered_then_and_never_runs(tiny_p
 
         running = threading.Thread(target=post, args=("running", msgpack_body(frame), {}))
         running.start()
-        _until(lambda: state.metrics.running._value.get() == 1)
+        until(lambda: state.metrics.running._value.get() == 1)
         # nothing measured yet, so the admission estimate lets both in; the timers answer them
         late = [threading.Thread(target=post, args=("header", msgpack_body(frame), {"x-deadline-ms": "300"})),
                 threading.Thread(target=post, args=("field", msgpack_body(frame, deadline_ms=300.0), {}))]
@@ -111,9 +104,9 @@ def test_retry_after_follows_the_backlog_not_a_constant(tiny_policy, frame):
         threads = [threading.Thread(target=lambda: c.post("/v1/act", content=msgpack_body(frame), headers=MSGPACK))
                    for _ in range(2)]
         threads[0].start()
-        _until(lambda: state.metrics.running._value.get() == 1)
+        until(lambda: state.metrics.running._value.get() == 1)
         threads[1].start()
-        _until(lambda: state.metrics.waiting._value.get() == 1)
+        until(lambda: state.metrics.waiting._value.get() == 1)
         refused = c.post("/v1/act", content=msgpack_body(frame), headers=MSGPACK)
         held.infer_may_run.set()
         for t in threads:

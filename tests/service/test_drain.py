@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 from fastapi.testclient import TestClient
 
@@ -11,14 +10,7 @@ from bluevla.service.app import create_app
 from bluevla.service.drain import drain
 from bluevla.service.settings import Settings
 
-from serve_support import MSGPACK, HeldPolicy, msgpack_body, wait_ready
-
-
-def _until(predicate, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "condition never held"
-        time.sleep(0.01)
+from serve_support import MSGPACK, HeldPolicy, msgpack_body, until, wait_ready
 
 
 def test_a_drain_that_times_out_answers_the_rest_with_json_503(tiny_policy, frame):
@@ -36,11 +28,11 @@ def test_a_drain_that_times_out_answers_the_rest_with_json_503(tiny_policy, fram
         threads = [threading.Thread(target=post, args=(m,)) for m in ("language", "direct", "direct")]
         for t in threads:
             t.start()
-        _until(lambda: state.metrics.running._value.get() == 1 and state.metrics.waiting._value.get() == 2)
+        until(lambda: state.metrics.running._value.get() == 1 and state.metrics.waiting._value.get() == 2)
         reports = []
         drainer = threading.Thread(target=lambda: reports.append(c.portal.call(drain, state, 0.2)))
         drainer.start()
-        _until(lambda: state.metrics.waiting._value.get() == 0)  # the queued two are failed after 0.2 s
+        until(lambda: state.metrics.waiting._value.get() == 0)  # the queued two are failed after 0.2 s
         held.infer_may_run.set()  # the running frame now sees its cancel flag at its first stage
         drainer.join(30)
         for t in threads:

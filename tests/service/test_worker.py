@@ -16,14 +16,7 @@ from bluevla.service.metrics import ServiceMetrics
 from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker, Job
 
-from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, value, wait_ready
-
-
-def _until(predicate, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "condition never held"
-        time.sleep(0.01)
+from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, until, value, wait_ready
 
 
 def test_readyz_waits_for_warmup_and_a_full_queue_answers_429_at_once(tiny_policy, frame):
@@ -49,10 +42,10 @@ def test_readyz_waits_for_warmup_and_a_full_queue_answers_429_at_once(tiny_polic
 
         running = threading.Thread(target=post)
         running.start()
-        _until(lambda: metrics.running._value.get() == 1)
+        until(lambda: metrics.running._value.get() == 1)
         queued = threading.Thread(target=post)
         queued.start()
-        _until(lambda: metrics.waiting._value.get() == 1)
+        until(lambda: metrics.waiting._value.get() == 1)
         started = time.monotonic()
         refused = c.post("/v1/act", content=msgpack_body(frame), headers=MSGPACK)
         assert time.monotonic() - started < 2.0  # answered at once, not after the frames ahead of it

@@ -37,6 +37,14 @@ def wait_ready(client: Any, timeout_s: float = 120.0) -> None:
         time.sleep(0.05)
 
 
+def until(predicate: Any, timeout_s: float = 30.0) -> None:
+    """Poll `predicate()` every 10 ms until it holds; fail after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "condition never held"
+        time.sleep(0.01)
+
+
 def camera_frame(seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (*CAMERA, 3), dtype=np.uint8)
 
