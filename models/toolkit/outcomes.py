@@ -139,15 +139,20 @@ def _record(path: Path, where: str, raw: Any) -> RouteOutcome:
     )
 
 
+def read_json(path: Path, *, missing: str) -> Any:
+    """The parsed JSON of `path`; FileNotFoundError `{missing}{path}` or ValueError naming the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{missing}{path}")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+
+
 def load_results(path: str | Path) -> ResultFile:
     """Parse one leaderboard result file; errors name the file and the offending field."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"result file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    data = read_json(path, missing="result file not found: ")
     if not isinstance(data, dict) or not isinstance(data.get("_checkpoint"), dict):
         raise _field_error(path, "_checkpoint", "missing (not a leaderboard result file)")
     records_raw = data["_checkpoint"].get("records")
@@ -212,12 +217,7 @@ def load_route_junctions(path: str | Path) -> dict[str, RouteJunction]:
     one; format in docs/toolkit.md): `{"format": "bluevla.route_junctions/1", "routes": {"4937": {"waypoints": 311,
     "first_junction": 57, "town": "Town12"}, …}}`. Errors name the file and the route."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--junctions: file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    data = read_json(path, missing="--junctions: file not found: ")
     if not isinstance(data, dict) or data.get("format") != JUNCTIONS_FORMAT:
         found = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise _field_error(path, "format", f"expected {JUNCTIONS_FORMAT!r}, got {found!r}")
@@ -252,12 +252,7 @@ class Run:
 def load_manifest(path: str | Path) -> list[Run]:
     """Parse and check a run manifest; result files and feature folders must exist."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"manifest not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    data = read_json(path, missing="manifest not found: ")
     if not isinstance(data, dict) or not isinstance(data.get("runs"), list) or not data["runs"]:
         raise _field_error(path, "runs", "expected a non-empty list of runs")
     base = path.parent
