@@ -10,14 +10,13 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from bluevla.clients import protocol as P
 from bluevla.service.app import create_app
 from bluevla.service.metrics import ServiceMetrics
 from bluevla.service.settings import Settings
 from bluevla.service.transport import start_deadline
 from bluevla.service.worker import DeadlineExceeded, InferenceWorker, Job
 
-from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, until, value, wait_ready
+from serve_support import MSGPACK, HeldPolicy, msgpack_body, scrape, until, value, wait_ready, wire_frame
 
 
 def test_a_queued_frame_past_its_deadline_is_answered_then_and_never_runs(tiny_policy, frame):
@@ -58,10 +57,6 @@ def test_a_queued_frame_past_its_deadline_is_answered_then_and_never_runs(tiny_p
     assert bad.status_code == 422 and bad.json()["error"]["field"] == "x-deadline-ms"
 
 
-def _observation(frame):
-    return P.parse_observation(P.observation_to_wire(frame, 4.0, TARGET_POINTS, mode="direct"))
-
-
 def test_admission_refuses_at_once_when_the_measured_backlog_ends_after_the_deadline(tiny_policy, frame):
     held = HeldPolicy(tiny_policy)
     held.infer_may_run.clear()
@@ -72,7 +67,7 @@ def test_admission_refuses_at_once_when_the_measured_backlog_ends_after_the_dead
 
     async def scenario():
         loop = asyncio.get_running_loop()
-        jobs = [Job(_observation(frame), loop) for _ in range(2)]
+        jobs = [Job(wire_frame(frame), loop) for _ in range(2)]
         for job in jobs:
             worker.submit(job)  # no deadline: accepted
         while held.infer_calls == 0:
@@ -80,8 +75,8 @@ def test_admission_refuses_at_once_when_the_measured_backlog_ends_after_the_dead
         assert 3.0 < worker.backlog_s() <= 4.0  # the running frame's rest + one queued, 2 s each
         now = time.monotonic()
         with pytest.raises(DeadlineExceeded):
-            worker.submit(Job(_observation(frame), loop, received=now, deadline=now + 1.0))
-        roomy = Job(_observation(frame), loop, received=now, deadline=now + 30.0)
+            worker.submit(Job(wire_frame(frame), loop, received=now, deadline=now + 1.0))
+        roomy = Job(wire_frame(frame), loop, received=now, deadline=now + 30.0)
         worker.submit(roomy)  # fits: admitted
         held.infer_may_run.set()
         await asyncio.gather(*(j.future for j in [*jobs, roomy]))

@@ -9,14 +9,13 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from bluevla.clients import protocol as P
 from bluevla.models.types import Cancelled
 from bluevla.service.app import create_app
 from bluevla.service.metrics import ServiceMetrics
 from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker, Job
 
-from serve_support import MSGPACK, TARGET_POINTS, HeldPolicy, msgpack_body, scrape, until, value, wait_ready
+from serve_support import MSGPACK, HeldPolicy, msgpack_body, scrape, until, value, wait_ready, wire_frame
 
 
 def test_readyz_waits_for_warmup_and_a_full_queue_answers_429_at_once(tiny_policy, frame):
@@ -64,10 +63,6 @@ def test_readyz_waits_for_warmup_and_a_full_queue_answers_429_at_once(tiny_polic
         assert value(samples, "bluevla_requests_rejected_total", reason="not_ready") == 1
 
 
-def _observation(frame, mode):
-    return P.parse_observation(P.observation_to_wire(frame, 4.0, TARGET_POINTS, mode=mode))
-
-
 def test_cancelled_jobs_stop_queued_or_mid_generation(tiny_policy, frame):
     held = HeldPolicy(tiny_policy)
     held.infer_may_run.clear()
@@ -77,7 +72,7 @@ def test_cancelled_jobs_stop_queued_or_mid_generation(tiny_policy, frame):
 
     async def scenario():
         loop = asyncio.get_running_loop()
-        first, second = Job(_observation(frame, "direct"), loop), Job(_observation(frame, "direct"), loop)
+        first, second = Job(wire_frame(frame, "direct"), loop), Job(wire_frame(frame, "direct"), loop)
         worker.submit(first)
         worker.submit(second)
         while held.infer_calls == 0:
@@ -89,7 +84,7 @@ def test_cancelled_jobs_stop_queued_or_mid_generation(tiny_policy, frame):
             await second.future
         assert held.infer_calls == 1  # the cancelled frame never reached the model
 
-        talking = Job(_observation(frame, "language"), loop, events=asyncio.Queue())
+        talking = Job(wire_frame(frame, "language"), loop, events=asyncio.Queue())
         worker.submit(talking)
         kinds = []
         while (event := await talking.events.get())[0] != "done":

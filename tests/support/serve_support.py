@@ -37,6 +37,15 @@ def wait_ready(client: Any, timeout_s: float = 120.0) -> None:
         time.sleep(0.05)
 
 
+def wire_frame(image: np.ndarray, mode: str = "direct", speed: float = 4.0) -> Any:
+    """What the worker receives: an observation through the wire's validation, as the model's typed Frame."""
+    from bluevla.clients import protocol as P
+    from bluevla.service.transport import to_frame
+
+    obs = P.parse_observation(P.observation_to_wire(image, speed, TARGET_POINTS, mode=mode))
+    return to_frame(obs, request_id="test")
+
+
 def until(predicate: Any, timeout_s: float = 30.0) -> None:
     """Poll `predicate()` every 10 ms until it holds; fail after `timeout_s`."""
     deadline = time.monotonic() + timeout_s
