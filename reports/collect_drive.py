@@ -16,11 +16,14 @@ here = Path(__file__).parent
 fair = json.loads((here / "sim_fairness.json").read_text())["scenarios"]
 table: dict = {}
 per_route: dict = {}
-for summary_path in sorted(out.glob("*/summary.json")):
+for summary_path in sorted(out.glob("*/*/summary.json")):
     summary = json.loads(summary_path.read_text())
     records = json.loads((summary_path.parent / "results.json").read_text())["_checkpoint"]["records"]
     completion = [r["scores"]["score_route"] for r in records]
     scenario, mode = summary["scenario"], summary["mode"]
+    label = summary_path.parent.parent.name  # drive: the trained preset; tiny: the random one (direct mode)
+    if label != "drive":
+        mode = f"{label}-random-{mode}"
     table.setdefault(scenario, {})[mode] = {
         "success_rate": summary["success_rate"], "driving_score": summary["driving_score"],
         "route_completion": sum(completion) / len(completion), "episodes": len(records), "seed": summary["seed"],
@@ -28,7 +31,7 @@ for summary_path in sorted(out.glob("*/summary.json")):
         "activation_ratio": summary["activation_ratio"], "client_latency_ms": summary["client_latency_ms"],
         "server_latency_ms": summary["server_latency_ms"],  # the policy alone; client = + queue behind 3 sims
     }
-    for r in records:
+    for r in records if label == "drive" else ():
         per_route.setdefault(scenario, {}).setdefault(r["route_id"], {})[mode] = r["status"]
 for scenario, row in table.items():
     for policy in ("expert", "lane-keeper"):
@@ -39,8 +42,8 @@ differs = {s: [rid for rid, m in routes.items() if "direct" in m and "language" 
 report = {
     "command": "OUT=/tmp/drive_eval sh reports/measure_drive.sh && python reports/collect_drive.py /tmp/drive_eval",
     "notes": "drive preset (models/weights/drive) served by bluevla serve; run seed 1000 (reset seeds 1000000 + "
-             "episode), disjoint from the training seeds 0-17 and held-out shards 90-92. expert / lane-keeper rows "
-             "are reports/sim_fairness.json (30 routes, same seed).",
+             "episode), disjoint from the training seeds 0-59 and held-out shards 90-93. expert / lane-keeper rows "
+             "are reports/sim_fairness.json (30 routes, same seed); tiny-random-direct: the random tiny preset.",
     "scenarios": table,
     "routes_where_direct_and_language_differ": differs,
 }

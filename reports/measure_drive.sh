@@ -1,27 +1,53 @@
 #!/bin/sh
 # Reproduces reports/drive_model.json: the trained `drive` preset served by ONE `bluevla serve`, driven by `bluevla
-# sim` on held-out traffic (run seed 1000: reset seeds 1000000 + episode; training used seeds 0-17, its held-out
-# shards 90-92), the three scenarios of a mode in parallel against the server, then `bluevla analyze results`.
-# Run from the repository root with the venv's bin on PATH. Routes per scenario and mode: N_<mode>_<scenario>.
+# sim` on held-out traffic (run seed 1000: reset seeds 1000000 + episode; training used seeds 0-59, its held-out
+# shards 90-93), two scenarios at a time against the server (2 cores), then `bluevla analyze results`; the random
+# `tiny` preset in direct mode as the floor; commentary accuracy (eval-text) and bench-model latencies.
+# Run from the repository root with the venv's bin on PATH. Routes per scenario and mode: N_<mode>_<scenario>
+# (default N, 30); N_tiny routes per scenario for the random preset (default 5).
 OUT=${OUT:-/tmp/drive_eval}
 PORT=${PORT:-8011}
+N=${N:-30}
 MODES=${MODES:-"direct language gate"}
+SCENARIOS=${SCENARIOS:-"highway merge racetrack exit"}
+VAL=${VAL:-runs/drive_val}
 mkdir -p $OUT
-bluevla serve --backbone drive --port $PORT --log-level warning > $OUT/serve.log 2>&1 &
-SERVER=$!
-trap 'kill $SERVER' EXIT
-for mode in $MODES; do
+
+drive() {  # drive <mode> <label> <routes> <scenario>...: at most two sims at once against $PORT
+  mode=$1 label=$2 n=$3; shift 3
   PIDS=""
-  for scenario in highway merge racetrack; do
-    eval n=\${N_${mode}_${scenario}:-10}
-    [ "$n" -gt 0 ] || continue
-    bluevla sim --url http://127.0.0.1:$PORT --scenario $scenario --mode $mode --episodes $n --seed 1000 \
-      --out $OUT/$scenario-$mode --manifest $OUT/$scenario-manifest.json --no-progress > $OUT/$scenario-$mode.log 2>&1 &
+  for scenario in "$@"; do
+    eval k=\${N_${mode}_${scenario}:-$n}
+    [ "$k" -gt 0 ] || continue
+    bluevla sim --url http://127.0.0.1:$PORT --scenario $scenario --mode $mode --episodes $k --seed 1000 \
+      --out $OUT/$label/$scenario-$mode --no-progress > $OUT/$label-$scenario-$mode.log 2>&1 &
     PIDS="$PIDS $!"
+    if [ $(echo $PIDS | wc -w) -ge 2 ]; then wait $PIDS; PIDS=""; fi
   done
   wait $PIDS
-  for scenario in highway merge racetrack; do
-    [ -f $OUT/$scenario-$mode/results.json ] && bluevla analyze results $OUT/$scenario-$mode/results.json \
-      --json $OUT/$scenario-$mode/analysis.json > /dev/null 2>&1
+  for scenario in "$@"; do
+    [ -f $OUT/$label/$scenario-$mode/results.json ] && bluevla analyze results \
+      $OUT/$label/$scenario-$mode/results.json --json $OUT/$label/$scenario-$mode/analysis.json > /dev/null 2>&1
   done
+}
+
+serve() {  # serve <backbone>: start it on $PORT, set SERVER
+  bluevla serve --backbone $1 --port $PORT --log-level warning > $OUT/serve-$1.log 2>&1 &
+  SERVER=$!
+}
+
+serve drive
+trap 'kill $SERVER 2>/dev/null' EXIT
+for mode in $MODES; do
+  drive $mode drive $N $SCENARIOS
 done
+kill $SERVER; wait $SERVER 2>/dev/null
+
+if [ "${N_tiny:-5}" -gt 0 ]; then
+  serve tiny
+  drive direct tiny ${N_tiny:-5} $SCENARIOS
+  kill $SERVER; wait $SERVER 2>/dev/null
+fi
+
+[ -d "$VAL" ] && bluevla train-backbone eval-text --data $VAL --frames 200 --json $OUT/eval_text.json > /dev/null
+bluevla bench-model --backbone drive --frames 20 --warmup 3 --json $OUT/bench.json > /dev/null

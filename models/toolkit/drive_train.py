@@ -42,7 +42,9 @@ class TrainConfig:
     val_seeds_from: int = 50  # shards with seed >= this are held out (validation, gate calibration, text eval)
     log_every: int = 25
     seed: int = 0
-    bf16_autocast: bool = True  # CPU autocast: AMX/AVX-512 bf16 matmuls, ~2× faster here; weights stay fp32
+    # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
+    # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
+    bf16_autocast: bool | None = None
 
 
 @dataclass
@@ -105,6 +107,17 @@ class SampleMaker:
         )
 
 
+def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
+    """True when /proc/cpuinfo lists AMX-BF16 or AVX512-BF16 (elsewhere: False, including non-Linux hosts)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    flags = set(cpuinfo.split())
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
+
+
 def lr_at(step: int, c: TrainConfig) -> float:
     if step < c.warmup_steps:
         return c.lr * (step + 1) / c.warmup_steps
@@ -150,6 +163,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     log = log_path.open("w") if log_path is not None else None
     started = time.perf_counter()
     first = last = None
+    bf16 = cpu_has_native_bf16() if c.bf16_autocast is None else c.bf16_autocast
     bar = tqdm(range(c.steps), unit="step", desc="train-backbone", disable=not progress)
     try:
         for step in bar:
@@ -157,7 +171,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             for group in opt.param_groups:
                 group["lr"] = lr
             batch = order[step * c.batch_size:(step + 1) * c.batch_size]
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=c.bf16_autocast):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
@@ -176,8 +190,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
         if log is not None:
             log.close()
     model.eval().requires_grad_(False)
-    summary = {"config": asdict(c), "train_frames": len(data), "first": first, "last": last,
-               "train_minutes": round((time.perf_counter() - started) / 60, 2)}
+    summary = {"config": {**asdict(c), "bf16_autocast": bf16}, "train_frames": len(data), "first": first,
+               "last": last, "train_minutes": round((time.perf_counter() - started) / 60, 2)}
     if val is not None and len(val):
         summary["validation"] = evaluate(model, make, val, 256, c.batch_size)
     model.eval().requires_grad_(False)

@@ -15,7 +15,14 @@ from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.toolkit.drive_batch import layout, packed_forward
 from bluevla.models.toolkit.drive_data import load_shards
 from bluevla.models.toolkit.drive_eval import token_accuracy
-from bluevla.models.toolkit.drive_train import Dataset, SampleMaker, TrainConfig, make_dataset, train
+from bluevla.models.toolkit.drive_train import (
+    Dataset,
+    SampleMaker,
+    TrainConfig,
+    cpu_has_native_bf16,
+    make_dataset,
+    train,
+)
 from bluevla.models.types import Frame
 
 # The drive preset's layout (2×1 tiles, top-down camera, drive tokenizer), shrunk to train in seconds.
@@ -91,6 +98,12 @@ def test_shards_load_back_without_pickle_and_stuck_frames_are_dropped(tmp_path):
                         frame=np.arange(6), scenario=np.array("highway"), seed=np.array(3))
     loaded = make_dataset(load_shards(tmp_path))
     assert len(loaded) == 5 and set(loaded.scenario) == {"highway"} and set(loaded.seed) == {3}
+
+
+def test_bf16_autocast_only_where_the_cpu_has_native_bf16():
+    assert cpu_has_native_bf16("flags : fpu sse avx2 amx_bf16 amx_tile")
+    assert cpu_has_native_bf16("flags : avx512f avx512_bf16")
+    assert not cpu_has_native_bf16("flags : fpu sse avx2 fma")  # emulated bf16: ~15x slower, so off
 
 
 def test_token_accuracy_counts_missing_tokens_as_wrong():
