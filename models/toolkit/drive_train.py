@@ -41,6 +41,7 @@ class TrainConfig:
     text_weight: float = 1.0  # commentary cross-entropy weight (the L1 terms weigh 1 each)
     val_seeds_from: int = 50  # shards with seed >= this are held out (validation, gate calibration, text eval)
     log_every: int = 25
+    balance_scenarios: bool = True  # each scenario ~equally often in the batches (highway routes are 4x shorter)
     seed: int = 0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
@@ -145,6 +146,18 @@ def evaluate(model: SimLingoBackbone, make: SampleMaker, data: Dataset, n: int, 
     return dict(zip(("loss", "direct_l1", "language_l1", "text_ce", "text_accuracy"), map(float, mean)))
 
 
+def batch_order(data: Dataset, c: TrainConfig) -> np.ndarray:
+    """Row indices for all steps: epochs of permutations, or with `balance_scenarios` every scenario equally likely
+    (rows drawn with replacement, uniform within a scenario)."""
+    rng = np.random.default_rng(c.seed)
+    n = c.steps * c.batch_size
+    if not c.balance_scenarios:
+        return np.concatenate([rng.permutation(len(data)) for _ in range(n // len(data) + 1)])[:n]
+    _, inverse, counts = np.unique(data.scenario, return_inverse=True, return_counts=True)
+    weights = 1.0 / (counts[inverse] * len(counts))
+    return rng.choice(len(data), size=n, p=weights / weights.sum())
+
+
 def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path | None = None,
           val: Dataset | None = None, progress: bool = True) -> tuple[SimLingoBackbone, dict[str, Any]]:
     """Train a fresh backbone of `cfg` (weights seeded by `c.seed`) for `c.steps` steps; returns it and a summary."""
@@ -158,8 +171,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=c.lr, betas=(0.9, 0.95))
-    rng = np.random.default_rng(c.seed)
-    order = np.concatenate([rng.permutation(len(data)) for _ in range(c.steps * c.batch_size // len(data) + 1)])
+    order = batch_order(data, c)
     log = log_path.open("w") if log_path is not None else None
     started = time.perf_counter()
     first = last = None

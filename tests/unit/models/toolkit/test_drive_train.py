@@ -19,6 +19,7 @@ from bluevla.models.toolkit.drive_train import (
     Dataset,
     SampleMaker,
     TrainConfig,
+    batch_order,
     cpu_has_native_bf16,
     make_dataset,
     train,
@@ -98,6 +99,16 @@ def test_shards_load_back_without_pickle_and_stuck_frames_are_dropped(tmp_path):
                         frame=np.arange(6), scenario=np.array("highway"), seed=np.array(3))
     loaded = make_dataset(load_shards(tmp_path))
     assert len(loaded) == 5 and set(loaded.scenario) == {"highway"} and set(loaded.seed) == {3}
+
+
+def test_balanced_batches_draw_each_scenario_equally_often():
+    data = toy_dataset(40)
+    data.scenario = np.array(["highway"] * 4 + ["racetrack"] * 36)  # highway: 10 % of the rows
+    order = batch_order(data, TrainConfig(steps=500, batch_size=8, seed=1))
+    share = float(np.mean(data.scenario[order] == "highway"))
+    assert 0.45 < share < 0.55
+    plain = batch_order(data, TrainConfig(steps=500, batch_size=8, seed=1, balance_scenarios=False))
+    assert float(np.mean(data.scenario[plain] == "highway")) < 0.15
 
 
 def test_bf16_autocast_only_where_the_cpu_has_native_bf16():
