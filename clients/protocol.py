@@ -475,5 +475,6 @@ class ServerMetadata(BaseModel):
     hidden_size: int
     num_image_tokens: int | None = None  # image tokens in the prompt for a frame of image_size
     max_body_bytes: int | None = None  # request body / WebSocket message limit
+    max_image_pixels: int | None = None  # width × height limit of an image (413 above it)
     modes: list[str] = Field(default_factory=lambda: list(MODES))
     version: str = ""

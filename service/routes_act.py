@@ -74,7 +74,8 @@ async def act(request: Request) -> Response:
         header_deadline = parse_deadline_header(request.headers.get("x-deadline-ms"))
         binary = body_is_msgpack(request.headers.get("content-type"))
         body = await _read_body(request, state.settings.max_body_bytes)
-        obs = parse_body(body, binary=binary, record_enabled=state.settings.record is not None)
+        obs = parse_body(body, state.settings, binary=binary)
+        del body
         loop = asyncio.get_running_loop()
         job = Job(to_frame(obs, rid), loop, request_id=rid, received=received,
                   events=asyncio.Queue() if stream else None,

@@ -86,7 +86,8 @@ async def _session(ws: WebSocket, state: Any, *, as_msgpack: bool) -> None:
                     raise ProtocolError("malformed_msgpack", "text frames are not observations; send msgpack as "
                                                              "a binary frame", status=400)
                 check_size(len(data), state.settings.max_body_bytes)
-                obs = parse_body(data, binary=True, record_enabled=state.settings.record is not None)
+                obs = parse_body(data, state.settings, binary=True)
+                del message, data  # the observation holds what it needs: the message bytes go now
                 job = Job(to_frame(obs, rid), loop, request_id=rid, received=received,
                           deadline=start_deadline(received, state.settings, obs.deadline_ms))
                 state.worker.submit(job)

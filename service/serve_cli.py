@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 GATE_KINDS = ("mlp", "random", "speed", "acceleration", "steering", "always", "never")
 
@@ -26,6 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--queue-size", dest="queue_size", type=int, help="frames that may wait; more get 429 [8]")
     p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
                    help="request body / WebSocket message limit, larger gets 413 [8388608]")
+    p.add_argument("--max-image-pixels", dest="max_image_pixels", type=int,
+                   help="image width x height limit, read from the header before decoding; more gets 413 [16000000]")
     p.add_argument("--retry-after-s", dest="retry_after_s", type=int, help="Retry-After sent with 429/503 [1]")
     p.add_argument("--max-queue-delay-ms", dest="max_queue_delay_ms", type=float,
                    help="refuse a frame that cannot start within this many ms (503 deadline_exceeded) [off]")
@@ -45,12 +48,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=serve)
 
 
+def uvicorn_config(app: Any, settings: Any) -> Any:
+    """uvicorn's config for `app`: the WebSocket limits that bound memory per connection, the drain's grace."""
+    import uvicorn
+
+    return uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level,
+        # a message above the body limit closes the connection (1009) before it is buffered whole; the session
+        # reads one message ahead at most, and uvicorn stops reading the socket while it holds one more
+        # (max_queue matters for its legacy websockets implementation), so a client pushing faster than frames
+        # are served is throttled by TCP instead of filling the server's memory
+        ws_max_size=settings.max_body_bytes, ws_max_queue=1,
+        # the drain has answered every accepted frame before uvicorn's own shutdown starts: what is left is
+        # writing the last responses out
+        timeout_graceful_shutdown=5,
+    )
+
+
 def serve(args: argparse.Namespace) -> int:
     import logging
     import os
     import sys
 
-    import uvicorn
     from pydantic import ValidationError
 
     from bluevla.service.app import create_app
@@ -76,7 +95,7 @@ def serve(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--backbone: no such directory: {settings.backbone}")
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    server: uvicorn.Server | None = None
+    server: DrainingServer | None = None
     failed: list[BaseException] = []
 
     def stop_on_failure(exc: BaseException) -> None:  # worker thread: loading or warm-up failed
@@ -85,14 +104,7 @@ def serve(args: argparse.Namespace) -> int:
             server.should_exit = True
 
     app = create_app(settings, on_failure=stop_on_failure)
-    config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=settings.log_level,
-        ws_max_size=max(4 * settings.max_body_bytes, 16 * 1024 * 1024),  # larger frames get an in-band 413 first
-        # the drain has answered every accepted frame before uvicorn's own shutdown starts: what is left is
-        # writing the last responses out
-        timeout_graceful_shutdown=5,
-    )
-    server = DrainingServer(config, app.state.service, settings.drain_timeout_s)
+    server = DrainingServer(uvicorn_config(app, settings), app.state.service, settings.drain_timeout_s)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the product never reaches a model hub
     server.run()
     if failed:

@@ -28,6 +28,9 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)  # 0: pick a free port
     queue_size: int = Field(8, ge=1)  # frames that may wait for the worker; more get 429 at once
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)  # request body / WebSocket message limit → 413
+    # width × height of an image, from an encoded image's header before any decoding (a 191 KiB PNG can hold
+    # 8192² pixels, 200 MB decoded) or from an array's shape; more → 413 naming image
+    max_image_pixels: int = Field(16_000_000, ge=1)
     retry_after_s: int = Field(1, ge=0)  # Retry-After seconds sent with 429 and 503
     # a frame that cannot start within this many ms of arriving is refused (503 deadline_exceeded); None: no
     # server-wide bound, only the clients' own deadlines (X-Deadline-Ms, deadline_ms)

@@ -4,6 +4,7 @@ server_timing, exception → counted error (status, body, headers). The routes o
 from __future__ import annotations
 
 import asyncio
+import io
 import logging
 import re
 import time
@@ -11,11 +12,16 @@ import uuid
 from collections.abc import Awaitable
 from typing import Any
 
+import numpy as np
+from PIL import Image
+
 from bluevla.clients.protocol import (
     MAX_DEADLINE_MS,
+    MAX_IMAGE_SIDE,
     MSGPACK_CONTENT_TYPES,
     Observation,
     ProtocolError,
+    clean_message,
     error_to_wire,
     loads_json,
     parse_observation,
@@ -27,7 +33,7 @@ from bluevla.service.worker import DeadlineExceeded, Job, NotReady, QueueFull, S
 
 log = logging.getLogger("bluevla.transport")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
-REJECTED_KINDS = ("body_too_large", "unsupported_media_type")  # counted as rejections, not errors
+REJECTED_KINDS = ("body_too_large", "image_too_large", "unsupported_media_type")  # rejections, not errors
 
 
 class ClientGone(Exception):
@@ -57,12 +63,41 @@ def check_size(n_bytes: int, limit: int) -> None:
                             status=413)
 
 
-def parse_body(body: bytes, *, binary: bool, record_enabled: bool) -> Observation:
+def parse_body(body: bytes, settings: Any, *, binary: bool) -> Observation:
+    """A request body → Observation, every field checked, the image's size included (from its header)."""
     obs = parse_observation(unpackb(body, strict=False) if binary else loads_json(body), from_json=not binary)
-    if obs.record and not record_enabled:
+    if obs.record and settings.record is None:
         raise ProtocolError("invalid_field", "this server was started without --record DIR; nothing would be "
                                              "recorded", field="record")
+    check_image_size(obs.image, settings.max_image_pixels)
     return obs
+
+
+def image_size(image: np.ndarray | bytes) -> tuple[int, int]:
+    """(width, height) of an array, or of JPEG/PNG bytes from their header alone: Pillow's open is lazy and
+    decodes no pixel until load(), so this costs the header's bytes, not the image's."""
+    if isinstance(image, np.ndarray):
+        return image.shape[1], image.shape[0]
+    try:
+        with Image.open(io.BytesIO(image)) as img:
+            return img.size
+    except Image.DecompressionBombError:  # twice Pillow's own limit (~179 MP): no server decodes that
+        raise ProtocolError("image_too_large", "the header declares more pixels than the decoder accepts",
+                            field="image", status=413) from None
+    except Exception as exc:  # Pillow raises several types (and ValueError for oversized text chunks)
+        raise ProtocolError("invalid_image", f"the JPEG/PNG header does not parse ({clean_message(str(exc))})",
+                            field="image") from None
+
+
+def check_image_size(image: np.ndarray | bytes, max_pixels: int) -> None:
+    """The pixel cap (413) and the side limit (422), before the image is decoded or reaches the worker."""
+    width, height = image_size(image)
+    if width * height > max_pixels:
+        raise ProtocolError("image_too_large", f"{width}×{height} is {width * height} pixels, more than the limit "
+                                               f"of {max_pixels} (--max-image-pixels)", field="image", status=413)
+    if not (1 <= width <= MAX_IMAGE_SIDE and 1 <= height <= MAX_IMAGE_SIDE):
+        raise ProtocolError("invalid_image", f"size {width}×{height} outside 1..{MAX_IMAGE_SIDE} px per side",
+                            field="image")
 
 
 def parse_deadline_header(header: str | None) -> float | None:

@@ -44,3 +44,14 @@ def test_threshold_units_follow_the_gate_kind():
     assert Settings(gate_kind="speed", threshold=6.5).threshold == 6.5  # m/s for the speed gate
     with pytest.raises(ValueError, match="--threshold / BLUEVLA_THRESHOLD: must be in"):
         serve_cli.serve(_parse(["--gate-kind", "random", "--threshold", "2"]))
+
+
+def test_memory_limits_come_from_flags_and_environment(monkeypatch):
+    monkeypatch.setenv("BLUEVLA_MAX_IMAGE_PIXELS", "1000000")
+    assert settings_from_args(_parse([])).max_image_pixels == 1_000_000
+    s = settings_from_args(_parse(["--max-image-pixels", "2000000", "--max-body-bytes", "65536"]))
+    assert (s.max_image_pixels, s.max_body_bytes) == (2_000_000, 65536)
+    monkeypatch.delenv("BLUEVLA_MAX_IMAGE_PIXELS")
+    assert Settings().max_image_pixels == 16_000_000
+    config = serve_cli.uvicorn_config(object(), s)  # the WebSocket message limit is the body limit, not 4x
+    assert (config.ws_max_size, config.ws_max_queue) == (65536, 1)
