@@ -36,6 +36,7 @@ MSGPACK_CONTENT_TYPES = ("application/msgpack", "application/x-msgpack", "applic
 MAX_IMAGE_SIDE = 8192  # pixels; anything larger is refused before it reaches the model
 MAX_DEADLINE_MS = 3_600_000.0  # an hour: anything longer is not a deadline for a driving decision
 MAX_ABS_SPEED = 1000.0  # m/s; keeps the prompt's number formatting bounded
+_INT64_MAX = 2**63 - 1
 _JPEG_MAGIC = b"\xff\xd8\xff"
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _REFUSED_DTYPE_KINDS = ("O", "V", "c")  # object (pickle), void/structured, complex
@@ -76,6 +77,8 @@ def _type_name(value: Any) -> str:
     """What a wrong value was, without echoing it (a repr can be long, or show an address)."""
     if isinstance(value, np.ndarray):
         return f"a {value.dtype} array"
+    if isinstance(value, _MalformedArray):
+        return "a malformed ndarray"
     return type(value).__name__
 
 
@@ -110,33 +113,45 @@ def _get(obj: Mapping, key: str) -> Any:
 
 
 def _decode_ndarray(obj: Mapping) -> np.ndarray | _MalformedArray:
+    raw_dtype, raw_shape, data = _get(obj, "dtype"), _get(obj, "shape"), _get(obj, "data")
+    if not isinstance(raw_dtype, str):  # np.dtype() would also take a number or a list of fields
+        return _MalformedArray("bad ndarray header (dtype must be a string such as '<f4')")
+    if not isinstance(raw_shape, (list, tuple)) or len(raw_shape) > 32 or not all(
+            isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**63 for s in raw_shape):
+        return _MalformedArray("bad ndarray header (shape must be a list of non-negative integers)")
     try:
-        dtype = np.dtype(_get(obj, "dtype"))
-        shape = tuple(int(s) for s in _get(obj, "shape"))
-        data = _get(obj, "data")
-    except (TypeError, ValueError) as exc:
-        return _MalformedArray(f"bad ndarray header ({clean_message(str(exc))})")
-    if dtype.kind in _REFUSED_DTYPE_KINDS:
-        return _MalformedArray(f"dtype {dtype} is not allowed on the wire")
-    if not isinstance(data, (bytes, bytearray)) or any(s < 0 for s in shape):
-        return _MalformedArray("ndarray data must be bytes and its shape non-negative")
+        dtype = np.dtype(raw_dtype)
+    except Exception:  # TypeError, ValueError, SyntaxError (numpy parses some strings as expressions)
+        return _MalformedArray("bad ndarray header (not a numpy dtype)")
+    if dtype.kind in _REFUSED_DTYPE_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        return _MalformedArray(f"dtype {dtype.str} is not allowed on the wire")
+    if not isinstance(data, (bytes, bytearray)):
+        return _MalformedArray("ndarray data must be bytes")
+    shape = tuple(raw_shape)
     expected = math.prod(shape) * dtype.itemsize
-    if len(data) != expected:
-        return _MalformedArray(f"ndarray data is {len(data)} bytes, shape {shape} of {dtype} needs {expected}")
+    if len(data) != expected or dtype.itemsize == 0:
+        return _MalformedArray(f"ndarray data is {len(data)} bytes, shape {shape} of {dtype.str} needs {expected}")
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # copy: writable, owns its memory
+
+
+def _decode_scalar(obj: Mapping) -> np.generic | _MalformedArray:
+    raw_dtype, data = _get(obj, "dtype"), _get(obj, "data")
+    if not isinstance(raw_dtype, str):
+        return _MalformedArray("bad numpy scalar (dtype must be a string such as '<f8')")
+    try:
+        dtype = np.dtype(raw_dtype)
+        if dtype.kind in _REFUSED_DTYPE_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+            return _MalformedArray(f"dtype {dtype.str} is not allowed on the wire")
+        return dtype.type(data)
+    except Exception:  # TypeError, ValueError, OverflowError (an int8 of 1000), …
+        return _MalformedArray("bad numpy scalar (its data does not fit its dtype)")
 
 
 def _object_hook(obj: dict) -> Any:
     if "__ndarray__" in obj or b"__ndarray__" in obj:
         return _decode_ndarray(obj)
     if "__npgeneric__" in obj or b"__npgeneric__" in obj:
-        try:
-            dtype = np.dtype(_get(obj, "dtype"))
-            if dtype.kind in _REFUSED_DTYPE_KINDS:
-                return _MalformedArray(f"dtype {dtype} is not allowed on the wire")
-            return dtype.type(_get(obj, "data"))
-        except (TypeError, ValueError) as exc:
-            return _MalformedArray(f"bad numpy scalar ({clean_message(str(exc))})")
+        return _decode_scalar(obj)
     return obj
 
 
@@ -263,7 +278,10 @@ def _validate_target_points(value: Any) -> np.ndarray:
             raise ProtocolError("invalid_field", "must be two [x, y] pairs, shape (2, 2)", field="target_points")
         if not all(_is_number(v) for row in value for v in row):
             raise ProtocolError("invalid_field", "must hold numbers (not strings or bools)", field="target_points")
-        points = np.array(value, dtype=np.float64)
+        try:
+            points = np.array(value, dtype=np.float64)
+        except OverflowError:  # a JSON integer of hundreds of digits
+            raise ProtocolError("invalid_field", "must hold numbers that fit a float", field="target_points") from None
     else:
         raise ProtocolError("invalid_field", f"must be a (2, 2) array or list of numbers, got {_type_name(value)}",
                             field="target_points")
@@ -271,7 +289,11 @@ def _validate_target_points(value: Any) -> np.ndarray:
         raise ProtocolError("invalid_field", f"shape must be (2, 2), got {points.shape}", field="target_points")
     if not np.isfinite(points).all():
         raise ProtocolError("invalid_field", "must be finite (got NaN or inf)", field="target_points")
-    return points.astype(np.float32)
+    with np.errstate(over="ignore"):
+        points = points.astype(np.float32)
+    if not np.isfinite(points).all():  # 1e300 is finite, but not as the float32 the model takes
+        raise ProtocolError("invalid_field", "must fit a float32 (|x| < 3.4e38 m)", field="target_points")
+    return points
 
 
 # ---------------------------------------------------------------- observation
@@ -299,8 +321,8 @@ class Observation(BaseModel):
     target_points: Any  # np.ndarray (2, 2) float32, ego frame metres, x forward, y left
     mode: Literal["gate", "language", "direct"] = "gate"
     route_id: str | None = Field(None, max_length=256, strict=True)
-    frame: int | None = Field(None, ge=0, strict=True)
-    seed: int | None = Field(None, strict=True)
+    frame: int | None = Field(None, ge=0, le=_INT64_MAX, strict=True)  # int64, as recordings store it
+    seed: int | None = Field(None, ge=-_INT64_MAX - 1, le=_INT64_MAX, strict=True)
     ego: Ego | None = None
     record: bool = Field(False, strict=True)  # per-frame opt-in to feature recording
     # ms after the server receives the frame by which it must start, else 503 deadline_exceeded at once
@@ -331,6 +353,14 @@ def _text_keys(obj: Mapping, where: str | None) -> dict[str, Any]:
     return out
 
 
+def _is_utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def parse_observation(obj: Any, *, from_json: bool = False) -> Observation:
     """A decoded request body → Observation, or ProtocolError naming the first bad field."""
     if not isinstance(obj, Mapping):
@@ -339,23 +369,29 @@ def parse_observation(obj: Any, *, from_json: bool = False) -> Observation:
     for key in ("image", "speed", "target_points"):
         if key not in raw or raw[key] is None:
             raise ProtocolError("missing_field", "required", field=key)
+    for key, value in raw.items():
+        if isinstance(value, _MalformedArray):
+            # only the observation's own keys are echoed: an unknown key may be long or not printable
+            known = key in Observation.model_fields
+            raise ProtocolError("invalid_field", value.reason if known else f"a key outside the observation "
+                                f"holds a malformed ndarray ({value.reason})", field=key if known else None)
     mode = _plain(raw.get("mode", "gate"))
     if isinstance(mode, bytes):
         mode = mode.decode(errors="replace")
     if mode is None:
         mode = "gate"
-    if mode not in MODES:
-        got = repr(mode[:40]) if isinstance(mode, str) else _type_name(mode)
+    if not isinstance(mode, str) or mode not in MODES:  # an array's == would be elementwise
+        got = ascii(mode[:40]) if isinstance(mode, str) else _type_name(mode)
         raise ProtocolError("unknown_mode", f"must be one of {'|'.join(MODES)}, got {got}", field="mode")
-    for key, value in raw.items():
-        if isinstance(value, _MalformedArray):
-            raise ProtocolError("invalid_field", value.reason, field=key)
     fields = {k: _plain(v) for k, v in raw.items() if k not in ("image", "target_points")}
     fields["mode"] = mode
     if isinstance(fields.get("ego"), Mapping):
         fields["ego"] = {k: _plain(v) for k, v in _text_keys(fields["ego"], "ego").items()}
     if isinstance(fields.get("route_id"), int) and not isinstance(fields["route_id"], bool):
         fields["route_id"] = str(fields["route_id"])
+    if isinstance(fields.get("route_id"), str) and not _is_utf8(fields["route_id"]):
+        # JSON can spell a lone surrogate (\ud800); the reply echoes route_id, and no UTF-8 encoder takes it
+        raise ProtocolError("invalid_field", "must be valid Unicode text (no lone surrogates)", field="route_id")
     if isinstance(fields.get("speed"), bool):
         raise ProtocolError("invalid_field", "must be a number (m/s), got a bool", field="speed")
     image = _validate_image(raw["image"], from_json=from_json)

@@ -10,7 +10,7 @@ import io
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from bluevla.clients.protocol import MAX_IMAGE_SIDE
 
@@ -31,14 +31,16 @@ def decode_image(image: np.ndarray | bytes | bytearray | memoryview) -> np.ndarr
     if isinstance(image, (bytes, bytearray, memoryview)):
         try:
             with Image.open(io.BytesIO(bytes(image))) as img:
-                if max(img.size) > MAX_IMAGE_SIDE:
-                    raise ValueError(f"image: {img.size[0]}×{img.size[1]} is larger than {MAX_IMAGE_SIDE} px")
-                if img.format not in ("JPEG", "PNG"):
-                    raise ValueError(f"image: encoded as {img.format}, expected JPEG or PNG")
-                array = np.asarray(img.convert("RGB"))
-        except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as exc:
+                (width, height), encoding = img.size, img.format
+                if max(width, height) <= MAX_IMAGE_SIDE and encoding in ("JPEG", "PNG"):
+                    return np.asarray(img.convert("RGB"))
+        except MemoryError:
+            raise
+        except Exception as exc:  # OSError, SyntaxError, ValueError (oversized PNG text chunks), bomb errors, …
             raise ValueError(f"image: bytes do not decode as JPEG or PNG ({exc})") from exc
-        return array
+        if max(width, height) > MAX_IMAGE_SIDE:
+            raise ValueError(f"image: {width}×{height} is larger than {MAX_IMAGE_SIDE} px")
+        raise ValueError(f"image: encoded as {encoding}, expected JPEG or PNG")
     return image
 
 

@@ -10,6 +10,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from bluevla.clients.protocol import ServerMetadata, error_to_wire
 from bluevla.models.types import Policy
@@ -19,6 +20,10 @@ from bluevla.service.settings import Settings
 from bluevla.service.worker import InferenceWorker
 
 log = logging.getLogger("bluevla.app")
+_ROUTING_ERRORS = {  # status → (kind, field, message)
+    404: ("not_found", "path", "no such endpoint (see docs/service.md#endpoints)"),
+    405: ("method_not_allowed", "method", "this endpoint does not take that method"),
+}
 
 
 class ServiceState:
@@ -113,6 +118,14 @@ def create_app(
     key = settings.api_key.get_secret_value() if settings.api_key is not None else None
     app.add_middleware(AccessGuard, api_key=key, protect_metrics=settings.protect_metrics,
                        allowed_origins=settings.allowed_origins)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def routing_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        """404 and 405 in the service's own error shape (FastAPI's default is {"detail": ...})."""
+        kind, field, message = _ROUTING_ERRORS.get(exc.status_code, ("http_error", None, "refused"))
+        body = error_to_wire(kind, f"{field}: {message}" if field else message, field=field,
+                             status=exc.status_code)
+        return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:

@@ -11,6 +11,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
+from starlette.requests import ClientDisconnect
 
 from bluevla.clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, branch_name, packb
 from bluevla.service.transport import (
@@ -33,12 +34,15 @@ router = APIRouter()
 
 async def _read_body(request: Request, limit: int) -> bytes:
     declared = request.headers.get("content-length", "")
-    if declared.isdigit():
+    if declared.isascii() and declared.isdigit():  # str.isdigit alone takes "²", which int() refuses
         check_size(int(declared), limit)  # refuse before reading a byte
     body = bytearray()
-    async for chunk in request.stream():
-        body += chunk
-        check_size(len(body), limit)
+    try:
+        async for chunk in request.stream():
+            body += chunk
+            check_size(len(body), limit)
+    except ClientDisconnect:  # the client left halfway through its body
+        raise ClientGone() from None
     return bytes(body)
 
 
@@ -60,7 +64,7 @@ def _wants_stream(request: Request) -> bool:
         return False
     if raw.lower() in ("true", "1", "yes", "on"):
         return True
-    raise ProtocolError("invalid_field", f"must be true or false, got {raw!r}", field="stream")
+    raise ProtocolError("invalid_field", f"must be true or false, got {ascii(raw[:40])}", field="stream")
 
 
 @router.post("/v1/act")

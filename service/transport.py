@@ -29,7 +29,7 @@ from bluevla.clients.protocol import (
     unpackb,
 )
 from bluevla.models.types import Cancelled, Decision, EgoState, Frame, FrameTags
-from bluevla.service.worker import DeadlineExceeded, Job, NotReady, QueueFull, ShuttingDown
+from bluevla.service.worker import DeadlineExceeded, Job, NotReady, QueueFull, ShuttingDown, input_error
 
 log = logging.getLogger("bluevla.transport")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -123,12 +123,16 @@ def start_deadline(received: float, settings: Any, *budgets_ms: float | None) ->
 
 
 def to_frame(obs: Observation, request_id: str) -> Frame:
-    """The validated observation as the model's typed input (the wire already checked every field)."""
+    """The validated observation as the model's typed input. The wire already checked every field; should the
+    model's own checks ever be stricter, the frame is still the client's mistake (422 naming the field), not a 500."""
     e = obs.ego
     ego = None if e is None else EgoState(x=e.x, y=e.y, yaw=e.yaw, speed=e.speed, acceleration=e.acceleration,
                                           steer=e.steer)
     tags = FrameTags(request_id=request_id, route_id=obs.route_id, seed=obs.seed, frame=obs.frame, record=obs.record)
-    return Frame(obs.image, obs.speed, obs.target_points, mode=obs.mode, ego=ego, tags=tags)
+    try:
+        return Frame(obs.image, obs.speed, obs.target_points, mode=obs.mode, ego=ego, tags=tags)
+    except ValueError as exc:
+        raise input_error(exc) from None
 
 
 def build_reply(job: Job, decision: Decision, *, binary: bool) -> dict[str, Any]:

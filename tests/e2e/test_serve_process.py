@@ -15,12 +15,12 @@ import websockets.sync.client
 
 from bluevla.clients import protocol as P
 
+from bad_inputs import http_cases, ws_cases
 from serve_support import (
     BLUEVLA,
     JSON,
     MSGPACK,
     TARGET_POINTS,
-    bad_requests,
     camera_frame,
     json_body,
     metric_types,
@@ -28,7 +28,6 @@ from serve_support import (
     scrape,
     serve_process,
     value,
-    ws_bad_messages,
 )
 
 FRAME = camera_frame(1)
@@ -90,14 +89,15 @@ def test_json_msgpack_and_sse_over_http(http):
 
 
 def test_every_bad_http_request_is_refused_and_the_next_is_served(http):
-    for name, body, headers, status, kind, field in bad_requests(FRAME):
-        r = http.post("/v1/act", content=body, headers=headers)
-        assert r.status_code == status, (name, r.text)
-        assert (r.json()["error"]["kind"], r.json()["error"]["field"]) == (kind, field), name
-        assert http.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK).status_code == 200, name
-    big = http.post("/v1/act", content=b"\x00" * (LIMIT + 1), headers=MSGPACK)
-    assert big.status_code == 413 and big.json()["error"]["kind"] == "body_too_large"
-    assert http.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK).status_code == 200
+    for case in http_cases(FRAME, LIMIT):
+        if not case.wire:
+            continue
+        body = iter(case.body) if isinstance(case.body, list) else case.body
+        r = http.request(case.method, case.path, content=body, headers=case.headers)
+        assert r.status_code == case.status, (case.name, r.text)
+        assert (r.json()["error"]["kind"], r.json()["error"]["field"]) == (case.kind, case.field), case.name
+        assert http.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK).status_code == 200, case.name
+    assert value(scrape(http.get("/metrics").text), "bluevla_errors_total", kind="internal") == 0
 
 
 def test_openpi_websocket_client_works_unchanged(server):
@@ -118,7 +118,7 @@ def test_openpi_websocket_client_works_unchanged(server):
 def test_raw_websocket_in_band_errors_and_order(server):
     with websockets.sync.client.connect(_ws_url(server), max_size=None) as ws:
         assert P.unpackb(ws.recv())["protocol_version"] == P.PROTOCOL_VERSION
-        for name, message, kind, field in ws_bad_messages(FRAME):
+        for name, message, kind, field in ws_cases(FRAME):
             ws.send(message)
             error = json.loads(ws.recv())["error"]
             assert (error["kind"], error["field"]) == (kind, field), name

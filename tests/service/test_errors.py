@@ -1,27 +1,24 @@
-"""Bad input never hurts the service: every malformed request gets a counted 4xx JSON error naming the problem,
-over HTTP and over the WebSocket, and the next good request is served."""
+"""Bad input never hurts the service: every kind of the bad-input matrix (tests/support/bad_inputs.py) gets a 4xx
+JSON error naming the field, counted, with no object repr in its text, over HTTP and over the WebSocket, and the
+next good request is served."""
 
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
 from bluevla.clients import protocol as P
 
-from serve_support import (
-    LIMIT_BYTES,
-    MSGPACK,
-    bad_requests,
-    camera_frame,
-    msgpack_body,
-    scrape,
-    value,
-    ws_bad_messages,
-)
+from bad_inputs import http_cases, ws_cases
+from serve_support import LIMIT_BYTES, MSGPACK, camera_frame, msgpack_body, scrape, value
 
 FRAME = camera_frame(0)
-REJECTED = ("unsupported_media_type", "body_too_large")
+HTTP_CASES = http_cases(FRAME, LIMIT_BYTES)
+REJECTED = ("unsupported_media_type", "body_too_large", "image_too_large")
+ROUTING = ("not_found", "method_not_allowed")  # refused before any route: not counted, like 401 and 403
+_ADDRESS = re.compile(r"0x[0-9a-fA-F]{6,}|object at|Traceback")
 
 
 def _counted(samples: dict, kind: str) -> float:
@@ -30,45 +27,42 @@ def _counted(samples: dict, kind: str) -> float:
     return value(samples, "bluevla_errors_total", kind=kind)
 
 
-@pytest.mark.parametrize(("name", "body", "headers", "status", "kind", "field"), bad_requests(FRAME),
-                         ids=[case[0] for case in bad_requests(FRAME)])
-def test_http_bad_request_is_named_counted_and_harmless(client, name, body, headers, status, kind, field):
-    before = scrape(client.get("/metrics").text)
-    r = client.post("/v1/act", content=body, headers=headers)
-    assert r.status_code == status, r.text
-    error = r.json()["error"]
-    assert (error["kind"], error["field"]) == (kind, field)
+def _check_error(error: dict, status: int, kind: str, field: str | None, name: str) -> None:
+    assert 400 <= error["status"] < 500 and error["status"] == status, (name, error)
+    assert (error["kind"], error["field"]) == (kind, field), (name, error)
+    message = error["message"]
     if field:
-        assert error["message"].startswith(f"{field}:")
+        assert message.startswith(f"{field}:"), (name, message)
+    assert len(message) <= 300 and not _ADDRESS.search(message), (name, message)
+
+
+def test_the_matrix_is_wide():
+    assert len({case.name for case in HTTP_CASES}) == len(HTTP_CASES) >= 80
+    assert len({case[0] for case in ws_cases(FRAME)}) >= 15
+
+
+@pytest.mark.parametrize("case", HTTP_CASES, ids=[case.name for case in HTTP_CASES])
+def test_http_bad_request_is_named_counted_and_harmless(client, case):
+    before = scrape(client.get("/metrics").text)
+    body = iter(case.body) if isinstance(case.body, list) else case.body
+    r = client.request(case.method, case.path, content=body, headers=case.headers)
+    assert r.status_code == case.status, (case.name, r.text)
+    _check_error(r.json()["error"], case.status, case.kind, case.field, case.name)
     after = scrape(client.get("/metrics").text)
-    assert _counted(after, kind) == _counted(before, kind) + 1
+    assert _counted(after, case.kind) == _counted(before, case.kind) + (case.kind not in ROUTING)
+    assert value(after, "bluevla_errors_total", kind="internal") == value(before, "bluevla_errors_total",
+                                                                           kind="internal")
     good = client.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK)
     assert good.status_code == 200 and P.unpackb(good.content)["route"].shape == (20, 2)
 
 
-def test_http_body_over_the_limit_is_413_before_reading(client):
-    before = scrape(client.get("/metrics").text)
-    r = client.post("/v1/act", content=b"\x00" * (LIMIT_BYTES + 1), headers=MSGPACK)
-    assert r.status_code == 413 and r.json()["error"]["kind"] == "body_too_large"
-    chunked = client.post("/v1/act", content=iter([b"\x00" * LIMIT_BYTES, b"\x00" * 16]), headers=MSGPACK)
-    assert chunked.status_code == 413  # no Content-Length: counted while reading
-    after = scrape(client.get("/metrics").text)
-    assert _counted(after, "body_too_large") == _counted(before, "body_too_large") + 2
-    assert client.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK).status_code == 200
-
-
-def test_record_flag_without_a_record_directory_is_refused(client):
-    r = client.post("/v1/act", content=msgpack_body(FRAME, record=True), headers=MSGPACK)
-    assert r.status_code == 422 and r.json()["error"]["field"] == "record"
-
-
 @pytest.mark.parametrize("error_format", ["text", "msgpack"])
 def test_websocket_bad_messages_get_in_band_errors_and_the_session_goes_on(client, error_format):
-    cases = ws_bad_messages(FRAME) + [("over the limit", b"\x00" * (LIMIT_BYTES + 1), "body_too_large", None)]
+    cases = ws_cases(FRAME) + [("over the limit", b"\x00" * (LIMIT_BYTES + 1), "body_too_large", None)]
     before = scrape(client.get("/metrics").text)
     with client.websocket_connect(f"/v1/ws?errors={error_format}") as ws:
         P.unpackb(ws.receive_bytes())  # metadata
-        for name, message, kind, field in cases:
+        for i, (name, message, kind, field) in enumerate(cases):
             if isinstance(message, str):
                 ws.send_text(message)
             else:
@@ -79,11 +73,17 @@ def test_websocket_bad_messages_get_in_band_errors_and_the_session_goes_on(clien
                 error = json.loads(reply["text"])["error"]
             else:
                 error = P.unpackb(reply["bytes"])["error"]
-            assert (error["kind"], error["field"]) == (kind, field), (name, error)
-        ws.send_bytes(msgpack_body(FRAME, frame=5))
+            status = 413 if kind in ("body_too_large", "image_too_large") else error["status"]
+            _check_error(error, status, kind, field, name)
+            if error_format == "text":  # the next good frame is served, every time
+                ws.send_bytes(msgpack_body(FRAME, frame=i))
+                assert P.unpackb(ws.receive_bytes())["frame"] == i, name
+        ws.send_bytes(msgpack_body(FRAME, frame=99))
         result = P.unpackb(ws.receive_bytes())
-        assert result["frame"] == 5 and result["route"].shape == (20, 2)
+        assert result["frame"] == 99 and result["route"].shape == (20, 2)
     after = scrape(client.get("/metrics").text)
     for kind in {case[2] for case in cases}:
         expected = sum(case[2] == kind for case in cases)
         assert _counted(after, kind) - _counted(before, kind) == expected, kind
+    assert value(after, "bluevla_errors_total", kind="internal") == value(before, "bluevla_errors_total",
+                                                                           kind="internal")

@@ -1,5 +1,6 @@
-"""Helpers shared by the service and e2e tests: frames, the malformed-request list, a Prometheus scrape parser,
-and a wrapper that holds the real policy's warm-up or inference until a test lets it go."""
+"""Helpers shared by the service and e2e tests: frames, a Prometheus scrape parser, a wrapper that holds the real
+policy's warm-up or inference until a test lets it go, real server processes (the bad-input matrix is in
+bad_inputs.py)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import msgpack
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -64,92 +64,6 @@ def msgpack_body(image: np.ndarray, mode: str = "direct", **extra: Any) -> bytes
 
 def json_body(image: np.ndarray, mode: str = "direct", **extra: Any) -> bytes:
     return json.dumps(P.observation_to_wire(image, 4.0, TARGET_POINTS, mode=mode, binary=False, **extra)).encode()
-
-
-def bad_requests(image: np.ndarray) -> list[tuple[str, bytes, dict[str, str], int, str, str | None]]:
-    """(name, body, headers, HTTP status, counted kind, field named) for every malformed request the service
-    must refuse. The same bodies (minus the HTTP-only content-type cases) go over the WebSocket."""
-    good = P.observation_to_wire(image, 4.0, TARGET_POINTS, mode="direct")
-    small = good | {"image": image[:64, :64]}  # keeps error bodies small; shapes are still checked
-
-    def mp(**over: Any) -> bytes:
-        return P.packb({k: v for k, v in (small | over).items() if v is not ...})
-
-    return [
-        ("malformed json", b'{"image": ', JSON, 400, "malformed_json", None),
-        ("malformed msgpack", b"\xc1\x00\xff", MSGPACK, 400, "malformed_msgpack", None),
-        ("image does not decode", json.dumps(
-            P.observation_to_wire(image[:8, :8], 4.0, TARGET_POINTS, binary=False) | {"image": "bm90IGFuIGltYWdl"}
-        ).encode(), JSON, 422, "invalid_image", "image"),
-        ("truncated png", P.packb(small | {"image": P.encode_png(image[:32, :32])[:60]}), MSGPACK, 422,
-         "invalid_image", "image"),
-        ("image float dtype", mp(image=image[:64, :64].astype(np.float32)), MSGPACK, 422, "invalid_image", "image"),
-        ("image wrong shape", mp(image=image[:64, :64, 0]), MSGPACK, 422, "invalid_image", "image"),
-        ("speed nan", mp(speed=float("nan")), MSGPACK, 422, "invalid_field", "speed"),
-        ("speed inf", json.dumps(  # json.dumps writes the literal Infinity, which JSON parsers accept
-            P.observation_to_wire(image[:8, :8], float("inf"), TARGET_POINTS, binary=False)).encode(), JSON, 422,
-         "invalid_field", "speed"),
-        ("target points nan", mp(target_points=np.array([[1.0, np.nan], [2.0, 0.0]], np.float32)), MSGPACK, 422,
-         "invalid_field", "target_points"),
-        ("target points shape", mp(target_points=np.zeros((3, 2), np.float32)), MSGPACK, 422, "invalid_field",
-         "target_points"),
-        ("missing image", mp(image=...), MSGPACK, 422, "missing_field", "image"),
-        ("missing speed", mp(speed=...), MSGPACK, 422, "missing_field", "speed"),
-        ("unknown mode", mp(mode="always-talk"), MSGPACK, 422, "unknown_mode", "mode"),
-        ("unsupported content type", P.packb(small), {"content-type": "text/plain"}, 415, "unsupported_media_type",
-         "content-type"),
-        ("no content type", P.packb(small), {"content-type": ""}, 415, "unsupported_media_type", "content-type"),
-        *strictness_cases(image),
-    ]
-
-
-def strictness_cases(image: np.ndarray) -> list[tuple[str, bytes, dict[str, str], int, str, str | None]]:
-    """Mistakes that were answered 500 (RecursionError, UnicodeDecodeError) or accepted though wrong."""
-    small = P.observation_to_wire(image[:64, :64], 4.0, TARGET_POINTS, mode="direct")
-    as_json = P.observation_to_wire(image[:8, :8], 4.0, TARGET_POINTS, mode="direct", binary=False)
-    bad_key = msgpack.packb({b"\xff\xfe": 1}, use_bin_type=True)[1:]  # one bin-typed key/value pair
-    return [
-        ("deeply nested json", b'{"image": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", JSON, 400,
-         "malformed_json", None),
-        ("deeply nested msgpack", b"\x91" * 100_000 + b"\xc0", MSGPACK, 400, "malformed_msgpack", None),
-        ("msgpack key not utf-8", bytes([0x80 | (len(small) + 1)]) + P.packb(small)[1:] + bad_key, MSGPACK, 400,
-         "malformed_msgpack", None),
-        ("ego key not utf-8", P.packb(small | {"ego": {b"\xff": 1.0}}), MSGPACK, 400, "malformed_msgpack", "ego"),
-        ("target points unicode array", P.packb(small | {"target_points": np.array([["1", "2"], ["3", "4"]])}),
-         MSGPACK, 422, "invalid_field", "target_points"),
-        ("target points strings", json.dumps(as_json | {"target_points": [["6", "0"], ["14", "1"]]}).encode(), JSON,
-         422, "invalid_field", "target_points"),
-        ("speed as a string", json.dumps(as_json | {"speed": "5"}).encode(), JSON, 422, "invalid_field", "speed"),
-        ("ego speed as a string", P.packb(small | {"ego": {"speed": "5"}}), MSGPACK, 422, "invalid_field",
-         "ego.speed"),
-        ("frame as a float", P.packb(small | {"frame": 2.5}), MSGPACK, 422, "invalid_field", "frame"),
-    ]
-
-
-def ws_bad_messages(image: np.ndarray) -> list[tuple[str, bytes | str, str, str | None]]:
-    """(name, WebSocket message, counted kind, field named) for the in-band error tests."""
-    small = P.observation_to_wire(image[:64, :64], 4.0, TARGET_POINTS, mode="direct")
-
-    def mp(**over: Any) -> bytes:
-        return P.packb({k: v for k, v in (small | over).items() if v is not ...})
-
-    return [
-        ("malformed msgpack", b"\xc1\x00\xff", "malformed_msgpack", None),
-        ("text frame", json.dumps({"speed": 1.0}), "malformed_msgpack", None),
-        ("not a map", P.packb([1, 2, 3]), "invalid_field", None),
-        ("image bytes do not decode", mp(image=b"\xff\xd8\xffnot really a jpeg"), "invalid_image", "image"),
-        ("image float dtype", mp(image=image[:64, :64].astype(np.float64)), "invalid_image", "image"),
-        ("image wrong shape", mp(image=image[:64, :64, :1]), "invalid_image", "image"),
-        ("speed nan", mp(speed=float("nan")), "invalid_field", "speed"),
-        ("speed inf", mp(speed=float("-inf")), "invalid_field", "speed"),
-        ("target points inf", mp(target_points=[[1.0, 0.0], [float("inf"), 0.0]]), "invalid_field",
-         "target_points"),
-        ("target points shape", mp(target_points=[1.0, 2.0]), "invalid_field", "target_points"),
-        ("missing target points", mp(target_points=...), "missing_field", "target_points"),
-        ("unknown mode", mp(mode="loud"), "unknown_mode", "mode"),
-        ("object dtype", P.packb(small | {"image": {"__ndarray__": True, "data": b"\x80\x04N.", "dtype": "|O",
-                                                  "shape": [1]}}), "invalid_field", "image"),
-    ]
 
 
 def scrape(text: str) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
