@@ -2,8 +2,11 @@
 
 `HttpPolicy` (blocking, for simulators and the CARLA agent) and `AsyncHttpPolicy` (asyncio, for the load
 test) behave the same: wait for /readyz on open, a per-reply timeout after which the connection pool is thrown
-away and rebuilt, and one transparent retry when the server could not be reached at all (after waiting for it
-to be ready again: the request never left, so it cannot be served twice).
+away and rebuilt, and one transparent retry in two cases where the frame cannot have been served: the server
+could not be reached at all (after waiting for it to be ready again), or the connection failed before any reply
+arrived, as a pooled keep-alive connection does when the server closed it just as the request went out (sent
+again at once on a fresh connection, counted in `retries`). A connection that drops once the reply has begun is
+`ConnectionLost`, never resent: that frame was served.
 """
 
 from __future__ import annotations
@@ -55,6 +58,14 @@ def _timeout(timeout_s: float) -> httpx.Timeout:
     return httpx.Timeout(timeout_s, connect=min(timeout_s, 10.0))
 
 
+# the connection closed or reset before the response's status line and headers had arrived
+_BEFORE_REPLY = (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
+
+
+class _NoReply(Exception):
+    """The request failed on its connection before any reply: the server did not take the frame."""
+
+
 class HttpPolicy(PolicyClient):
     """Blocking HTTP policy client."""
 
@@ -66,6 +77,7 @@ class HttpPolicy(PolicyClient):
         self._client = self._open()
         self.metadata = self._client.get(INFO_PATH).json()
         self.reconnects = 0
+        self.retries = 0  # frames sent again on a fresh connection after one failed before any reply
 
     def _open(self) -> httpx.Client:
         return httpx.Client(base_url=self.base_url, timeout=_timeout(self.timeout_s), trust_env=False)
@@ -75,13 +87,24 @@ class HttpPolicy(PolicyClient):
         self._client = self._open()
         self.reconnects += 1
 
+    def _post(self, body: bytes, headers: dict[str, str]) -> httpx.Response:
+        request = self._client.build_request("POST", ACT_PATH, content=body, headers=headers)
+        try:
+            response = self._client.send(request, stream=True)  # returns once the status line and headers are in
+        except _BEFORE_REPLY as exc:
+            raise _NoReply(str(exc) or type(exc).__name__) from exc
+        try:
+            response.read()
+        finally:
+            response.close()
+        return response
+
     def infer(self, obs: dict) -> dict:
         body, content_type = encode_request(obs, self.fmt)
         headers = {"content-type": content_type, "accept": content_type}
         for attempt in (0, 1):
             try:
-                response = self._client.post(ACT_PATH, content=body, headers=headers)
-                return decode_response(response, frame_of(obs))
+                return decode_response(self._post(body, headers), frame_of(obs))
             except httpx.TimeoutException as exc:
                 self._reopen()  # the late reply dies with the old connection
                 raise ReplyTimeout(f"no reply within {self.timeout_s:.1f} s") from exc
@@ -90,9 +113,14 @@ class HttpPolicy(PolicyClient):
                 if attempt:
                     raise ServerUnavailable(f"{self.base_url} unreachable: {exc}") from exc
                 wait_for_ready(self.base_url, self.ready_timeout_s)
-            except httpx.TransportError as exc:
+            except _NoReply as exc:  # not served: send it again at once, on a fresh connection
                 self._reopen()
-                raise ConnectionLost(f"connection dropped while waiting for the reply: {exc}") from exc
+                if attempt:
+                    raise ConnectionLost(f"connection dropped before any reply, twice: {exc}") from exc
+                self.retries += 1
+            except httpx.TransportError as exc:  # the reply had begun: the frame was served, never resend it
+                self._reopen()
+                raise ConnectionLost(f"connection dropped while the reply came in: {exc}") from exc
         raise AssertionError("unreachable")
 
     def close(self) -> None:
@@ -109,6 +137,7 @@ class AsyncHttpPolicy:
         self._client = self._new_client()
         self.metadata: dict[str, Any] = {}
         self.reconnects = 0
+        self.retries = 0  # frames sent again on a fresh connection after one failed before any reply
 
     def _new_client(self) -> httpx.AsyncClient:
         return httpx.AsyncClient(base_url=self.base_url, timeout=_timeout(self.timeout_s), trust_env=False)
@@ -125,14 +154,25 @@ class AsyncHttpPolicy:
         self._client = self._new_client()
         self.reconnects += 1
 
+    async def _post(self, body: bytes, headers: dict[str, str]) -> httpx.Response:
+        request = self._client.build_request("POST", ACT_PATH, content=body, headers=headers)
+        try:
+            response = await self._client.send(request, stream=True)
+        except _BEFORE_REPLY as exc:
+            raise _NoReply(str(exc) or type(exc).__name__) from exc
+        try:
+            await response.aread()
+        finally:
+            await response.aclose()
+        return response
+
     async def infer(self, obs: dict, *, encoded: tuple[bytes, str] | None = None) -> dict:
         """`encoded` lets a caller pass a pre-encoded body (the load test encodes each frame once)."""
         body, content_type = encoded or encode_request(obs, self.fmt)
         headers = {"content-type": content_type, "accept": content_type}
         for attempt in (0, 1):
             try:
-                response = await self._client.post(ACT_PATH, content=body, headers=headers)
-                return decode_response(response, frame_of(obs))
+                return decode_response(await self._post(body, headers), frame_of(obs))
             except httpx.TimeoutException as exc:
                 await self._reopen()
                 raise ReplyTimeout(f"no reply within {self.timeout_s:.1f} s") from exc
@@ -141,9 +181,14 @@ class AsyncHttpPolicy:
                 if attempt:
                     raise ServerUnavailable(f"{self.base_url} unreachable: {exc}") from exc
                 await wait_for_ready_async(self.base_url, self.ready_timeout_s)
+            except _NoReply as exc:
+                await self._reopen()
+                if attempt:
+                    raise ConnectionLost(f"connection dropped before any reply, twice: {exc}") from exc
+                self.retries += 1
             except httpx.TransportError as exc:
                 await self._reopen()
-                raise ConnectionLost(f"connection dropped while waiting for the reply: {exc}") from exc
+                raise ConnectionLost(f"connection dropped while the reply came in: {exc}") from exc
         raise AssertionError("unreachable")
 
     def reset(self) -> None:

@@ -79,6 +79,7 @@ class WebsocketPolicy(PolicyClient):
         self._ws: websockets.sync.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
         self.reconnects = -1  # the first connect is not a reconnect
+        self.retries = 0  # frames sent again on a new connection because the old one was gone before the send
         self._connect()
 
     def _connect(self) -> None:
@@ -109,6 +110,7 @@ class WebsocketPolicy(PolicyClient):
         except ConnectionClosed:  # gone before this frame: it never reached the server
             self._drop()
             self._connect()
+            self.retries += 1
             self._ws.send(data)
         try:
             message = self._ws.recv(timeout=self.timeout_s)
@@ -138,6 +140,7 @@ class AsyncWebsocketPolicy:
         self._ws: websockets.asyncio.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
         self.reconnects = -1
+        self.retries = 0
 
     @classmethod
     async def open(cls, url: str, **kwargs: Any) -> AsyncWebsocketPolicy:
@@ -174,6 +177,7 @@ class AsyncWebsocketPolicy:
         except ConnectionClosed:
             await self._drop()
             await self._connect()
+            self.retries += 1
             await self._ws.send(data)
         try:
             message = await asyncio.wait_for(self._ws.recv(), self.timeout_s)

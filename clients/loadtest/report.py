@@ -29,6 +29,10 @@ def format_table(report: dict) -> str:
     lines.append("(ms; mean..p99: client side, send → reply; srv: the server's own time, receive → reply (server_timing"
                  " request_ms); queue: mean wait for the worker, inside srv; ovh: mean client − srv, i.e. transport and"
                  " (de)serialisation; tok/lang: generated tokens per language frame)")
+    retries = {mode: p["retries"] for mode, p in report["passes"].items() if "retries" in p}
+    if retries:
+        lines.append("client retries (sent again at once on a fresh connection, the first try had no reply): "
+                     + ", ".join(f"{mode} {n}" for mode, n in retries.items()))
     if report.get("speedup") is not None:
         rho = report["passes"]["gate"]["activation_ratio"]
         lines.append(f"speedup (mean language / mean gate): {report['speedup']:.2f}x   "

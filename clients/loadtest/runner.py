@@ -247,6 +247,8 @@ async def run_loadtest(
                 for client in pool:
                     await client.close()
     passes = {mode: runner.record.summary() for mode, runner in runners.items()}
+    for mode, pool in clients.items():  # frames the clients sent again (never served twice), warm-up included
+        passes[mode]["retries"] = sum(client.retries for client in pool)
     report = {
         "config": {**asdict(config), "modes": list(config.modes)},
         "server": clients[config.modes[0]][0].metadata if config.modes else {},

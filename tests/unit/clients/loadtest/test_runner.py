@@ -54,6 +54,7 @@ def test_closed_loop_passes_agree_with_server_and_ideal(stand_in):
     assert gate["latency_ms"]["p50"] <= gate["latency_ms"]["p99"]
     assert gate["fps"] > 0 and len(report["samples"]["gate"]["client_ms"]) == 16
     assert "speedup" in format_table(report)
+    assert gate["retries"] == 0 and "client retries" in format_table(report)
 
 
 def test_open_loop_over_websocket_is_bounded(stand_in, monkeypatch):
