@@ -26,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, help="port, 0 picks a free one [8000]")
     p.add_argument("--queue-size", dest="queue_size", type=int, help="frames that may wait; more get 429 [8]")
     p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
-                   help="request body / WebSocket message limit, larger gets 413 [8388608]")
+                   help="request body limit (413) and WebSocket message limit (close 1009) [8388608]")
     p.add_argument("--max-image-pixels", dest="max_image_pixels", type=int,
                    help="image width x height limit, read from the header before decoding; more gets 413 [16000000]")
     p.add_argument("--retry-after-s", dest="retry_after_s", type=int, help="Retry-After sent with 429/503 [1]")
