@@ -58,6 +58,9 @@ class StepLog:
     server_ms: float  # the policy's compute, server side (server_timing total_ms)
     server_request_ms: float  # the server's whole time for the request, queue included (request_ms)
     completion: float  # route completion so far, %
+    # the whole agent step, wall clock: render, target points, the request, then the controller and simulator over
+    # the step's physics ticks and the outcome rules; the simulator's share is loop_ms - client_ms
+    loop_ms: float = float("nan")
 
 
 @dataclass
@@ -164,6 +167,7 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         if max_steps is not None and frame >= max_steps:
             monitor.timeout("max_steps")
             break
+        step_started = time.perf_counter()
         ego = u.vehicle
         xy, heading, speed = ego.position.copy(), float(ego.heading), max(float(ego.speed), 0.0)
         image = fit_frame(env.render(), camera_hw) if (render or video) else None
@@ -207,7 +211,7 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
                       float(reply["gate_prob"]), bool(reply["language"]), str(reply.get("text") or ""), client_ms,
                       float(reply.get("server_timing", {}).get("total_ms", float("nan"))),
                       float(reply.get("server_timing", {}).get("request_ms", float("nan"))),
-                      monitor.progress.completion)
+                      monitor.progress.completion, 1000.0 * (time.perf_counter() - step_started))
         out.steps.append(log)
         if video:
             out.frames.append(_video_frame(u, image, log, reply, route, mode, xy, heading))

@@ -192,6 +192,7 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
         "client_latency_ms": latency_summary([st.client_ms for st in steps_all]),
         "server_latency_ms": latency_summary([st.server_ms for st in steps_all]),  # NaN (no server timing) skipped
         "server_request_ms": latency_summary([st.server_request_ms for st in steps_all]),
+        "loop_ms": latency_summary([st.loop_ms for st in steps_all]),  # whole agent step, simulator included
         "driving_score": document["driving score"], "success_rate": document["success rate"],
         "routes": summaries,
     }

@@ -96,6 +96,9 @@ def test_a_target_point_follower_completes_the_left_turn():
     assert record["scenario_name"] == "NonSignalizedJunctionLeftTurn_0"
     assert abs(abs(heading) - np.pi) < 0.3  # came in heading up the frame (-90°), leaves towards -x: a left turn
     assert len(out.steps) == record["meta"]["steps"] and out.steps[0].frame == 0
+    # the whole agent step (render, request, 3 physics ticks) takes longer than the request within it
+    assert all(0 < s.client_ms < s.loop_ms for s in out.steps)
+    assert sum(s.loop_ms for s in out.steps) <= 1000 * record["meta"]["duration_system"]
     # 3 physics ticks per decision; the goal is caught on the tick it is reached, mid-decision
     assert record["meta"]["duration_game"] == pytest.approx(record["meta"]["ticks"] / 15, abs=1e-3)
     assert (len(out.steps) - 1) / 5 < record["meta"]["duration_game"] <= len(out.steps) / 5
