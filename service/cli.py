@@ -18,12 +18,13 @@ COMMAND_MODULES = (
     "bluevla.models.toolkit.analyze_cli",  # analyze results | impact
     "bluevla.models.toolkit.convert_cli",  # convert simlingo
     "bluevla.models.toolkit.drive_cli",  # train-backbone collect | train | eval-text
+    "bluevla.models.toolkit.loop_cli",  # loop
     "bluevla.clients.sim.cli",  # sim
     "bluevla.clients.loadtest.cli",  # loadtest
 )
 # The install extra each command needs (pyproject.toml); the base install is the client library alone.
 EXTRA_OF = {"serve": "serve", "bench-model": "toolkit", "gate": "toolkit", "analyze": "toolkit", "convert": "toolkit",
-            "train-backbone": "sim", "sim": "sim", "loadtest": "loadtest"}
+            "train-backbone": "sim", "loop": "toolkit,sim", "sim": "sim", "loadtest": "loadtest"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,220 @@
+"""The loop's moving parts: `bluevla serve` subprocesses, and one closed-loop episode per folder, resumable.
+
+Each episode (phase, config, scenario, seed, route) is one `bluevla sim` run of one route (the runner API, in
+process) in its own folder, `OUT/<phase>/<config>/<scenario>/s<seed>/r<route>/`. The runner writes results.json,
+manifest.json, steps.jsonl, then summary.json last; an episode whose summary.json says it drove (no service
+error) is complete and is skipped on resume, so a crash loses at most the episode being driven. `started.json`
+(wall-clock time of the attempt) is written before each attempt: feature rows recorded before it belong to an
+earlier, interrupted attempt (`loop_labels`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+STARTED = "started.json"
+SUMMARY = "summary.json"
+
+
+@dataclass(frozen=True)
+class Episode:
+    phase: str  # collect | eval
+    config: str  # folder-safe name of the configuration (mode or gate), e.g. "language", "speed_8.5"
+    scenario: str
+    seed: int
+    route: int  # episode index: the same route in every mode and seed
+
+    def folder(self, out: Path) -> Path:
+        return Path(out) / self.phase / self.config / self.scenario / f"s{self.seed}" / f"r{self.route}"
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """What the report needs of one driven episode."""
+
+    route_id: str
+    scenario: str
+    seed: int
+    success: bool
+    driving_score: float  # the route's composed score, 0..100
+    status: str
+    frames: int
+    language_frames: int
+    model_ms: list[float]  # per frame: the policy's compute on the server (server_timing total_ms)
+    loop_ms: list[float]  # per frame: the whole agent step, simulator included
+
+
+def is_complete(folder: Path) -> bool:
+    """summary.json present (the runner writes it last) and its one route drove without a service error."""
+    path = Path(folder) / SUMMARY
+    if not path.is_file():
+        return False
+    try:
+        routes = json.loads(path.read_text()).get("routes") or []
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return False
+    return len(routes) == 1 and not routes[0].get("error")
+
+
+def started_at(folder: Path) -> float:
+    """Unix time the episode's last attempt started (0 when never started)."""
+    path = Path(folder) / STARTED
+    return float(json.loads(path.read_text())["time"]) if path.is_file() else 0.0
+
+
+def drive(episode: Episode, out: Path, url: str, *, mode: str, max_steps: int | None, record: bool = False,
+          features: Path | None = None, timeout_s: float = 120.0) -> Path:
+    """Drive one episode through the service at `url`; returns its folder. A service failure (the route ends as
+    'Agent crashed') leaves the episode incomplete and raises RuntimeError naming it."""
+    from bluevla.clients.sim.results import write_json
+    from bluevla.clients.sim.runner import SimSettings, run
+
+    folder = episode.folder(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / SUMMARY).unlink(missing_ok=True)
+    write_json(folder / STARTED, {"time": time.time()})
+    settings = SimSettings(url=url, scenario=episode.scenario, out=folder, episodes=1, first_episode=episode.route,
+                           seed=episode.seed, mode=mode, max_steps=max_steps, record=record,
+                           features=features if record else None, timeout_s=timeout_s, ready_timeout_s=60.0)
+    summary = run(settings, progress=False)
+    error = summary["routes"][0].get("error")
+    if error:
+        (folder / SUMMARY).unlink(missing_ok=True)  # not complete: the next run drives it again
+        raise RuntimeError(f"{folder}: the service failed during the episode ({error})")
+    return folder
+
+
+def read_stats(folder: Path) -> EpisodeStats:
+    """The stats of a complete episode folder."""
+    from bluevla.models.toolkit.outcomes import load_results
+
+    folder = Path(folder)
+    (record,) = load_results(folder / "results.json").records
+    summary = json.loads((folder / SUMMARY).read_text())
+    steps = [json.loads(line) for line in (folder / "steps.jsonl").read_text().splitlines() if line.strip()]
+    return EpisodeStats(
+        route_id=record.route_id, scenario=summary["scenario"], seed=int(summary["seed"]), success=record.success,
+        driving_score=record.score_composed, status=record.status, frames=len(steps),
+        language_frames=sum(bool(s["language"]) for s in steps),
+        model_ms=[float(s["server_ms"]) for s in steps],
+        loop_ms=[float(s.get("loop_ms", float("nan"))) for s in steps])
+
+
+# ---------------------------------------------------------------- bluevla serve subprocesses
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: the server gets SIGTERM (and drains, flushing its recorded features) if the loop dies."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+class ServeProcess:
+    """`bluevla serve ARGS` on 127.0.0.1 and a free port, its output in `log`; a context manager that waits for
+    /readyz on entry and stops the process by its PID on exit (SIGTERM, then SIGKILL after `stop_timeout_s`)."""
+
+    def __init__(self, args: list[str], log: Path, *, ready_timeout_s: float = 600.0, stop_timeout_s: float = 60.0):
+        self.args, self.log = list(args), Path(log)
+        self.ready_timeout_s, self.stop_timeout_s = ready_timeout_s, stop_timeout_s
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+        self.ready_s: float | None = None  # seconds from start to /readyz 200
+
+    def __enter__(self) -> ServeProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        import httpx
+
+        cmd = [sys.executable, "-m", "bluevla.service.cli", "serve", *self.args, "--host", "127.0.0.1",
+               "--port", str(self.port)]
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        started = time.monotonic()
+        with open(self.log, "ab") as sink:
+            sink.write(f"$ {' '.join(cmd)}\n".encode())
+            sink.flush()
+            self.proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT,
+                                         env=os.environ | {"HF_HUB_OFFLINE": "1"},
+                                         preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+        try:
+            with httpx.Client(base_url=self.url, timeout=5.0, trust_env=False) as client:
+                while True:
+                    if self.proc.poll() is not None:
+                        raise RuntimeError(f"bluevla serve {' '.join(self.args)} exited with {self.proc.returncode} "
+                                           f"before it was ready; its log: {self.log}\n{self.log_tail()}")
+                    if time.monotonic() - started > self.ready_timeout_s:
+                        raise RuntimeError(f"bluevla serve {' '.join(self.args)} not ready after "
+                                           f"{self.ready_timeout_s:.0f} s; its log: {self.log}")
+                    try:
+                        if client.get("/readyz").status_code == 200:
+                            break
+                    except httpx.TransportError:
+                        pass  # not listening yet
+                    time.sleep(0.2)
+        except BaseException:
+            self.stop()
+            raise
+        self.ready_s = time.monotonic() - started
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def stop(self) -> None:
+        """SIGTERM by PID (the server drains and flushes its recorder), SIGKILL if it outlives the timeout."""
+        proc, self.proc = self.proc, None
+        if proc is None or proc.poll() is not None:
+            return
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(self.stop_timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+def serve_args(backbone: str, *, device: str | None = None, extra: list[str] | None = None) -> list[str]:
+    """The flags every server of the loop gets, plus `extra` (gate, threshold, recording)."""
+    args = ["--backbone", backbone, "--log-level", "warning"]
+    if device is not None:
+        args += ["--device", device]
+    return args + list(extra or [])
+
+
+def mean(values: list[float]) -> float | None:
+    """Mean of the finite values, None when there are none."""
+    finite = [v for v in values if v == v and abs(v) != float("inf")]
+    return sum(finite) / len(finite) if finite else None
+
+
+__all__ = ["Episode", "EpisodeStats", "ServeProcess", "drive", "free_port", "is_complete", "mean", "read_stats",
+           "serve_args", "started_at"]
+
