@@ -308,7 +308,8 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
             name = f"{kind}_{t:.6g}"
             runs = gate_runs(name, ["--gate-kind", kind, "--threshold", repr(t)])
             rows_by_kind[kind].append(row(RULES[kind].format(t=t), kind, runs, threshold=t,
-                                          note=f"threshold at {entry['ratio']:.3f} of the collection's frames"))
+                                          note=f"language on {entry['ratio']:.3f} of the collection's frames "
+                                               f"(aimed at {entry['target_ratio']:g})"))
         if not entries:
             rows_by_kind[kind].append(row(kind, kind, [], note="no recorded frames to sweep on"))
 
