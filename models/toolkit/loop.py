@@ -142,8 +142,10 @@ class Progress:
             print(stamp + message, file=sys.stderr)
 
 
-def episodes_of(cfg: LoopConfig, phase: str, config: str, seeds: list[int]) -> list[Episode]:
-    return [Episode(phase, config, sc, seed, r) for sc in cfg.scenarios for r in range(cfg.routes) for seed in seeds]
+def episodes_of(cfg: LoopConfig, phase: str, configs: tuple[str, ...], seeds: list[int]) -> list[Episode]:
+    """Every scenario × route × seed × configuration, route by route."""
+    return [Episode(phase, config, sc, seed, r) for sc in cfg.scenarios for r in range(cfg.routes) for seed in seeds
+            for config in configs]
 
 
 def drive_all(cfg: LoopConfig, progress: Progress, name: str, extra: list[str],
@@ -182,10 +184,8 @@ def collect(cfg: LoopConfig, progress: Progress, servers: list[dict[str, Any]]) 
 
     out = Path(cfg.out)
     features = out / "collect" / "features"
-    episodes = [Episode("collect", m, e.scenario, e.seed, e.route)
-                for e in episodes_of(cfg, "collect", "-", cfg.collection_seeds) for m in MODES]
-    always = [Episode("eval", m, e.scenario, e.seed, e.route)
-              for e in episodes_of(cfg, "eval", "-", cfg.evaluation_seeds) for m in MODES]
+    episodes = episodes_of(cfg, "collect", MODES, cfg.collection_seeds)
+    always = episodes_of(cfg, "eval", MODES, cfg.evaluation_seeds)
     table = read_features(features) if features.is_dir() else None
     pending = set()
     for e in episodes:  # complete, and its frames recorded (a hard crash can lose the recorder's buffer)
@@ -233,7 +233,7 @@ def train(cfg: LoopConfig, frames: Any, labels: dict[str, Any]) -> dict[str, Any
 
 
 def _stats(cfg: LoopConfig, config: str) -> list[Any]:
-    return [read_stats(e.folder(cfg.out)) for e in episodes_of(cfg, "eval", config, cfg.evaluation_seeds)]
+    return [read_stats(e.folder(cfg.out)) for e in episodes_of(cfg, "eval", (config,), cfg.evaluation_seeds)]
 
 
 def _ratio(stats: list[Any]) -> float:
@@ -252,11 +252,12 @@ def complexity_scores(cfg: LoopConfig) -> dict[str, dict[tuple[str, int], int]]:
     scores: dict[str, dict[tuple[str, int], int]] = {}
     for phase, seeds in (("collection", cfg.collection_seeds), ("evaluation", cfg.evaluation_seeds)):
         scores[phase] = {}
-        for e in episodes_of(cfg, phase, "-", seeds):
-            key = f"{route_id(e.scenario, e.route)}|{e.seed}"
+        for e in episodes_of(cfg, phase, ("",), seeds):
+            rid = route_id(e.scenario, e.route)
+            key = f"{rid}|{e.seed}"
             if key not in cached:
                 cached[key] = complexity_score(e.scenario, e.route, e.seed)
-            scores[phase][(route_id(e.scenario, e.route), e.seed)] = cached[key]
+            scores[phase][(rid, e.seed)] = cached[key]
     write_json(path, {"score": f"other vehicles within {COMPLEXITY_RADIUS_M:g} m of the ego at the route's start",
                       "scores": cached})
     return scores
@@ -276,10 +277,10 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
 
     seeds = cfg.evaluation_seeds
     n_sweep = sum(len(v) for v in sweep.values())
-    progress.add(len(episodes_of(cfg, "eval", "-", seeds)) * (n_sweep + 1 + (training["status"] == "trained")))
+    progress.add(len(episodes_of(cfg, "eval", ("",), seeds)) * (n_sweep + 1 + (training["status"] == "trained")))
 
     def gate_runs(name: str, extra: list[str]) -> list[Any]:
-        work = [(e, "gate", False) for e in episodes_of(cfg, "eval", name, seeds)]
+        work = [(e, "gate", False) for e in episodes_of(cfg, "eval", (name,), seeds)]
         drive_all(cfg, progress, name, extra, work, servers)
         return _stats(cfg, name)
 
