@@ -83,14 +83,17 @@ class BluevlaDeployment:
       host and port are Ray's (the HTTP proxy), not the replica's.
     metrics_port: when set, each replica also serves its own /metrics on metrics_port + its rank on the node, so
       Prometheus can scrape every replica (through the proxy, /metrics answers from whichever replica Ray picks).
+    metrics_host: the address those bind, 127.0.0.1 unless set (0.0.0.0 for a Prometheus on another machine: then
+      firewall it, as the replica metrics have no API key).
     """
 
-    def __init__(self, settings: dict[str, Any], metrics_port: int | None = None):
+    def __init__(self, settings: dict[str, Any], metrics_port: int | None = None, metrics_host: str = "127.0.0.1"):
         from bluevla.service.settings import Settings
 
         self._settings = Settings(**settings)
         self.replica_id, local_rank = _replica_identity()
         self._metrics_port = None if metrics_port is None else int(metrics_port) + local_rank
+        self._metrics_host = metrics_host
         self._app: Any = None
 
     def __serve_build_asgi_app__(self) -> ReplicaApp:
@@ -100,8 +103,9 @@ class BluevlaDeployment:
         if self._metrics_port is not None:
             from prometheus_client import start_http_server
 
-            start_http_server(self._metrics_port, addr="0.0.0.0", registry=self._app.state.service.metrics.registry)
-            log.info("replica %s serves /metrics on port %d", self.replica_id, self._metrics_port)
+            start_http_server(self._metrics_port, addr=self._metrics_host,
+                              registry=self._app.state.service.metrics.registry)
+            log.info("replica %s serves /metrics on %s:%d", self.replica_id, self._metrics_host, self._metrics_port)
         return ReplicaApp(self._app, self.replica_id)
 
     def check_health(self) -> None:
@@ -111,7 +115,7 @@ class BluevlaDeployment:
             raise RuntimeError(f"policy failed: {type(worker.failure).__name__}: {worker.failure}")
 
 
-def build_app(settings: dict[str, Any], metrics_port: int | None = None,
+def build_app(settings: dict[str, Any], metrics_port: int | None = None, metrics_host: str = "127.0.0.1",
               **deployment_options: Any) -> serve.Application:
     """The Serve application for `settings` (Settings fields); `deployment_options` override the decorator's
     (num_replicas, autoscaling_config, max_ongoing_requests, max_queued_requests, ray_actor_options, ...).
@@ -126,12 +130,14 @@ def build_app(settings: dict[str, Any], metrics_port: int | None = None,
         first = exc.errors()[0]
         raise ValueError(f"bluevla on Ray: args.{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
     deployment = BluevlaDeployment.options(**deployment_options) if deployment_options else BluevlaDeployment
-    return deployment.bind(dict(settings), metrics_port)
+    return deployment.bind(dict(settings), metrics_port, metrics_host)
 
 
 def app_builder(args: dict[str, Any]) -> serve.Application:
     """`serve run` entry (import_path deploy.ray_serve:app_builder): the application's `args` from serve.yaml are
-    Settings fields plus an optional metrics_port; the yaml's `deployments` section sets the Serve options."""
+    Settings fields plus optional metrics_port and metrics_host; the yaml's `deployments` section sets the Serve
+    options."""
     settings = dict(args)
     metrics_port = settings.pop("metrics_port", None)
-    return build_app(settings, metrics_port)
+    metrics_host = settings.pop("metrics_host", "127.0.0.1")
+    return build_app(settings, metrics_port, metrics_host)

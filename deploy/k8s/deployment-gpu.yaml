@@ -18,8 +18,14 @@ spec:
         prometheus.io/port: "8000"
         prometheus.io/path: /metrics
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}
-      terminationGracePeriodSeconds: 30
+      automountServiceAccountToken: false  # the server never talks to the Kubernetes API
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      terminationGracePeriodSeconds: 45  # >= BLUEVLA_DRAIN_TIMEOUT_S + 10 s (uvicorn shutdown, the reply flush)
       tolerations:
         - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
       containers:
@@ -28,6 +34,7 @@ spec:
           env:
             - {name: BLUEVLA_HOST, value: "0.0.0.0"}
             - {name: BLUEVLA_PORT, value: "8000"}
+            - {name: BLUEVLA_DRAIN_TIMEOUT_S, value: "30"}  # SIGTERM: queued frames finish within this
             - {name: BLUEVLA_BACKBONE, value: /models/simlingo-1b}
             - {name: BLUEVLA_GATE, value: /models/gate.onnx}
           ports:
@@ -49,9 +56,14 @@ spec:
           resources:
             requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: 1}
             limits: {memory: 24Gi, nvidia.com/gpu: 1}
-          securityContext: {allowPrivilegeEscalation: false}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
           volumeMounts:
             - {name: models, mountPath: /models, readOnly: true}
+            - {name: tmp, mountPath: /tmp}  # the only writable path (read-only root filesystem)
       volumes:
+        - {name: tmp, emptyDir: {sizeLimit: 1Gi}}
         - name: models
           persistentVolumeClaim: {claimName: bluevla-models, readOnly: true}

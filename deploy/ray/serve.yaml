@@ -11,10 +11,11 @@ applications:
     route_prefix: /
     import_path: deploy.ray_serve:app_builder
     args:
-      backbone: tiny        # preset or a backbone directory present on every node
+      backbone: drive       # preset (drive: the trained default) or a directory present on every node
       # gate: /models/gate.onnx   # a gate file present on every node; default: the backbone's default gate
       queue_size: 8         # frames one replica lets wait for its worker (more get 429 from the replica)
       # metrics_port: 9100  # each replica serves /metrics on 9100 + its rank on the node, for Prometheus
+      # metrics_host: 0.0.0.0  # where those bind (default 127.0.0.1: a Prometheus on the same node only)
     deployments:
       - name: bluevla
         num_replicas: 2

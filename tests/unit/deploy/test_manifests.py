@@ -180,6 +180,55 @@ def test_deployment_probes_ports_and_scrape_annotations_match_the_service(name: 
     assert (gpus == 1) if name.endswith("gpu") else gpus is None
 
 
+@pytest.mark.parametrize("name", ["bluevla", "bluevla-gpu"])
+def test_deployment_is_hardened_and_its_grace_period_covers_the_drain(name: str) -> None:
+    (dep,) = [d for d in _k8s() if d["kind"] == "Deployment" and d["metadata"]["name"] == name]
+    pod = dep["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    assert pod["automountServiceAccountToken"] is False
+    assert pod["securityContext"]["seccompProfile"] == {"type": "RuntimeDefault"}
+    ctx = container["securityContext"]
+    assert ctx["readOnlyRootFilesystem"] is True and ctx["allowPrivilegeEscalation"] is False
+    assert ctx["capabilities"]["drop"] == ["ALL"]
+    mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    assert "emptyDir" in volumes[mounts["/tmp"]]  # the one writable path
+    env = {e["name"]: e["value"] for e in container["env"] if e["name"].startswith("BLUEVLA_")}
+    settings = _settings_from(env)
+    assert pod["terminationGracePeriodSeconds"] >= settings.drain_timeout_s + 10
+
+
+def test_network_policy_admits_only_the_service_port_and_no_egress() -> None:
+    docs = _k8s()
+    (policy,) = [d for d in docs if d["kind"] == "NetworkPolicy"]
+    (svc,) = [d for d in docs if d["kind"] == "Service"]
+    assert policy["spec"]["podSelector"]["matchLabels"].items() <= svc["spec"]["selector"].items()
+    assert set(policy["spec"]["policyTypes"]) == {"Ingress", "Egress"} and policy["spec"]["egress"] == []
+    ports = [p["port"] for rule in policy["spec"]["ingress"] for p in rule["ports"]]
+    assert ports == [p["port"] for p in svc["spec"]["ports"]]
+    kust = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
+    assert "networkpolicy.yaml" in kust["resources"]
+
+
+def test_compose_runs_read_only_without_capabilities_and_waits_for_the_drain() -> None:
+    service = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]["bluevla"]
+    assert service["read_only"] is True and service["cap_drop"] == ["ALL"] and "/tmp" in service["tmpfs"]
+    assert "no-new-privileges:true" in service["security_opt"]
+    from bluevla.service.settings import Settings
+
+    assert int(service["stop_grace_period"].removesuffix("s")) >= Settings().drain_timeout_s + 10
+
+
+def test_ray_replica_metrics_bind_loopback_unless_told() -> None:
+    import inspect
+
+    pytest.importorskip("ray", reason="the ray extra is not installed")
+    from deploy.ray_serve import build_app
+
+    assert inspect.signature(build_app).parameters["metrics_host"].default == "127.0.0.1"
+    assert '"0.0.0.0"' not in (DEPLOY / "ray_serve.py").read_text()
+
+
 def test_service_and_servicemonitor_reach_the_pods() -> None:
     docs = _k8s()
     (svc,) = [d for d in docs if d["kind"] == "Service"]
