@@ -1,7 +1,8 @@
-"""deploy/ray_serve.py on a local Ray instance: two replicas of the tiny backbone (deploy/ray/serve.yaml's
-application and deployment options), two concurrent WebSocket sessions plus concurrent HTTP posts. Both replicas
-answer, each reply names its replica, every replica's own /metrics counts the frames it answered, and the replies
-equal the same policy run in this process.
+"""deploy/ray_serve.py on a local Ray instance: two replicas (deploy/ray/serve.yaml's application and deployment
+options, its backbone set to tiny, whose slower frames keep both replicas busy; drive's are all answered by one),
+two concurrent WebSocket sessions plus concurrent HTTP posts. Both replicas answer, each reply names its replica,
+every replica's own /metrics counts the frames it answered, and the replies equal the same policy run in this
+process.
 
 Ray binds to the machine's network interface by default, so the driver runs inside a fresh network namespace with
 only loopback (and a PID namespace, so nothing Ray started outlives the test)."""
@@ -51,7 +52,7 @@ def ray_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("ray") / "result.json"
     log = out.with_name("driver.log")
     inner = (f"ip link set lo up; exec {sys.executable} {DRIVER} {out} --frames {FRAMES_PER_SESSION} "
-             f"--posts {POSTS} --set gate_kind={GATE_KIND}")
+             f"--posts {POSTS} --set gate_kind={GATE_KIND} --set backbone=tiny")
     with open(log, "wb") as sink:
         proc = subprocess.Popen([*prefix, "sh", "-c", inner], stdout=sink, stderr=subprocess.STDOUT,
                                 env=os.environ | {"RAY_USAGE_STATS_ENABLED": "0"}, start_new_session=True)

@@ -80,7 +80,8 @@ def test_packed_pass_equals_the_inference_path():
 
 def test_a_few_steps_make_every_loss_fall():
     data = toy_dataset()
-    config = TrainConfig(steps=25, batch_size=8, lr=3e-3, warmup_steps=3, seed=0, bf16_autocast=False)
+    config = TrainConfig(steps=25, batch_size=8, lr=3e-3, warmup_steps=3, seed=0, bf16_autocast=False,
+                         balance_scenarios=False)  # epochs: every toy frame seen once per 6 steps
     _, summary = train(SMALL, data, config, progress=False, val=data)
     first, val = summary["first"], summary["validation"]
     assert val["direct_l1"] < 0.5 * first["direct_l1"]
