@@ -3,8 +3,8 @@ explicit buckets; the policy hands back plain timings (ms) and this module conve
 
 Names (docs/design.md, "Metrics"): request latency per branch, stage latency, frames per branch,
 language-activation ratio and FPS over sliding windows, gate probability, generated tokens, time to first token,
-inter-token latency, running and waiting requests, rejections, errors, client disconnects, model info. No session
-or route ids as labels.
+inter-token latency, running and waiting requests, rejections, errors, client disconnects, model info; and the
+standard process_* series (resident memory, CPU seconds). No session or route ids as labels.
 """
 
 from __future__ import annotations
@@ -13,7 +13,15 @@ import threading
 import time
 from collections import deque
 
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    ProcessCollector,
+    generate_latest,
+)
 
 from bluevla.models.types import STAGES, Decision
 
@@ -63,6 +71,9 @@ class ServiceMetrics:
             "bluevla_client_disconnects", "Clients that went away while their frame waited or ran.", registry=r)
         self.model_info = Gauge(
             "bluevla_model_info", "The served model; value 1.", ["preset", "gate_sha256", "threshold"], registry=r)
+        # process_resident_memory_bytes, process_cpu_seconds_total, … (Prometheus' standard names, Linux /proc):
+        # what a dashboard or `bluevla soak` without the server's PID reads the server's memory from
+        ProcessCollector(registry=r)
         for branch in BRANCHES:  # export zeros from the start so rates and ratios exist before traffic
             self.frames.labels(branch=branch)
             self.request_duration.labels(branch=branch)

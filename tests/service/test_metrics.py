@@ -84,3 +84,12 @@ def test_ratio_and_fps_windows():
 
     time.sleep(0.6)  # every frame is now older than the FPS window
     assert value(scrape(metrics.render()[0].decode()), "bluevla_fps") == 0
+
+
+def test_process_memory_is_exported():
+    """The standard process collector on the app's registry: what `bluevla soak` reads without the server's PID."""
+    from bluevla.service.metrics import ServiceMetrics
+
+    samples = scrape(ServiceMetrics().render()[0].decode())
+    assert value(samples, "process_resident_memory_bytes") > 10 * 2**20  # this test process: tens of MB at least
+    assert value(samples, "process_cpu_seconds_total") > 0
