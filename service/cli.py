@@ -21,10 +21,12 @@ COMMAND_MODULES = (
     "bluevla.models.toolkit.loop_cli",  # loop
     "bluevla.clients.sim.cli",  # sim
     "bluevla.clients.loadtest.cli",  # loadtest
+    "bluevla.clients.loadtest.soak_cli",  # soak
 )
 # The install extra each command needs (pyproject.toml); the base install is the client library alone.
 EXTRA_OF = {"serve": "serve", "bench-model": "toolkit", "gate": "toolkit", "analyze": "toolkit", "convert": "toolkit",
-            "train-backbone": "sim", "loop": "toolkit,sim", "sim": "sim", "loadtest": "loadtest"}
+            "train-backbone": "sim", "loop": "toolkit,sim", "sim": "sim", "loadtest": "loadtest",
+            "soak": "loadtest"}
 
 
 def build_parser() -> argparse.ArgumentParser:
