@@ -53,7 +53,8 @@ def register(subparsers) -> None:
     src.add_argument("--distinct-frames", type=int, default=16, help="frames to cycle through (default %(default)s)")
     out = p.add_argument_group("measurement and output")
     out.add_argument("--window-s", type=float, default=60.0, help="latency/throughput window (default 60)")
-    out.add_argument("--warmup-s", type=float, help="RSS growth and drift are measured after this (default: a window)")
+    out.add_argument("--warmup-s", type=float,
+                     help="RSS growth and drift are measured after this (default: a window, at most half the run)")
     out.add_argument("--rss-interval-s", type=float, default=5.0, help="RSS sampling period (default 5)")
     out.add_argument("--json", help="write the report here")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -125,12 +126,13 @@ def run(args: argparse.Namespace) -> int:
     from bluevla.clients.policy_client import INFO_PATH, ServerUnavailable, http_base, wait_for_ready
 
     window_s = args.window_s
+    warmup_s = min(window_s, args.minutes * 30.0) if args.warmup_s is None else args.warmup_s
     config = SoakConfig(
         url=args.url or "http://127.0.0.1:8000", duration_s=args.minutes * 60.0, sessions=args.sessions,
         transports=tuple(t for t in args.transports.split(",") if t),
         modes=tuple(m for m in args.modes.split(",") if m), bad_fraction=args.bad_fraction,
         disconnect_fraction=args.disconnect_fraction, think_s=args.think_ms / 1000.0, window_s=window_s,
-        warmup_s=window_s if args.warmup_s is None else args.warmup_s, rss_interval_s=args.rss_interval_s,
+        warmup_s=warmup_s, rss_interval_s=args.rss_interval_s,
         timeout_s=args.timeout, ready_timeout_s=args.ready_timeout, seed=args.seed, server_pid=args.server_pid)
     config.check()  # before a server is started or waited for
     if args.distinct_frames < 1:
