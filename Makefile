@@ -9,7 +9,7 @@ PORT   ?= 8000
 # serve + toolkit + sim + loadtest for the product; ray and test for the suite (ray: ~80 MB, a minute more)
 EXTRAS := serve,toolkit,sim,loadtest,ray,test
 
-.PHONY: venv serve test test-fast lint bench clean
+.PHONY: venv serve test test-fast lint bench soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,6 +37,10 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/bluevla bench-model --backbone tiny --frames 3 --json runs/bench_model_tiny.json
+
+# the soak benchmark (not part of make test): 30 minutes of mixed traffic against its own drive server (docs/loadtest.md)
+soak: $(STAMP)
+	$(BIN)/bluevla soak --serve-backbone drive --minutes 30 --json runs/soak.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

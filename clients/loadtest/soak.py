@@ -148,6 +148,7 @@ class _Soak:
         self.server_rss: list[tuple[float, float | None]] = []
         self.client_rss: list[tuple[float, float | None]] = []
         self.rss_source = "proc" if config.server_pid is not None else None
+        self.retries: dict[str, int] = {}  # per transport, summed over its sessions' clients
         self.t0 = 0.0
 
     def elapsed(self) -> float:
@@ -291,7 +292,6 @@ class _Soak:
 
     async def run(self) -> SoakRecord:
         c = self.config
-        self.retries: dict[str, int] = {}
         async with httpx.AsyncClient(base_url=http_base(c.url), timeout=10.0, trust_env=False) as ops:
             probe = await self._open(c.transports[0])  # waits for /readyz; the server's metadata
             server = dict(probe.metadata)
