@@ -176,7 +176,8 @@ class _Soak:
             return
         client_ms = (time.perf_counter() - sent) * 1000.0
         server_ms = float(reply["server_timing"].get("request_ms", np.nan))
-        self.outcomes.append(Outcome(t, transport, "frame", mode, "200", None, reply["branch"], client_ms, server_ms))
+        self.outcomes.append(Outcome(t, transport, "frame", mode, "200", None, reply.get("branch"), client_ms,
+                                     server_ms))
 
     async def _bad(self, client, transport: str, frame: LoadFrame, case: str) -> None:
         t = self.elapsed()

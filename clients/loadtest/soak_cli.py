@@ -102,7 +102,8 @@ def _progress_bar(duration_s: float):
     """A callback drawing a tqdm bar over the run's seconds, and a close function."""
     from tqdm import tqdm
 
-    bar = tqdm(total=round(duration_s), desc="soak", unit="s", file=sys.stderr, leave=False)
+    bar = tqdm(total=round(duration_s), desc="soak", file=sys.stderr, leave=False,
+               bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} s [{elapsed}]{postfix}")
 
     def update(status: dict) -> None:
         bar.n = min(round(status["elapsed_s"]), bar.total)
