@@ -233,12 +233,11 @@ class _Soak:
         error = None if status in ("dropped", "200") else f"disconnect reply {status}"
         self.outcomes.append(Outcome(t, transport, "disconnect", case, status, error))
 
-    async def _session(self, session: int) -> None:
+    async def _session(self, session: int, client) -> None:
         c = self.config
         transport = c.transports[session % len(c.transports)]
         frames = self.png_frames if transport == "http-json" else self.frames
         rng = np.random.default_rng([c.seed, session])
-        client = await self._open(transport)
         try:
             index = 0
             while self.elapsed() < c.duration_s:
@@ -293,20 +292,25 @@ class _Soak:
 
     async def run(self) -> SoakRecord:
         c = self.config
+        clients = []
+        try:  # every connection is open (and the server ready) before the clock starts
+            for k in range(c.sessions):
+                clients.append(await self._open(c.transports[k % len(c.transports)]))
+        except BaseException:
+            for client in clients:
+                await client.close()
+            raise
         async with httpx.AsyncClient(base_url=http_base(c.url), timeout=10.0, trust_env=False) as ops:
-            probe = await self._open(c.transports[0])  # waits for /readyz; the server's metadata
-            server = dict(probe.metadata)
-            await probe.close()
             before = await self._counters(ops)
             self.t0 = time.perf_counter()
             sampler = asyncio.ensure_future(self._sampler(ops))
-            sessions = [asyncio.ensure_future(self._session(k)) for k in range(c.sessions)]
+            sessions = [asyncio.ensure_future(self._session(k, client)) for k, client in enumerate(clients)]
             _, cut = await asyncio.wait(sessions, timeout=c.duration_s + c.timeout_s + _CUT_GRACE_S)
             for task in cut:
                 task.cancel()
                 self.outcomes.append(Outcome(self.elapsed(), "-", "frame", "-", "cut", "unfinished_after_deadline"))
             await asyncio.gather(*sessions, return_exceptions=True)
-            for task in sessions:  # a session that could not even open its connection
+            for task in sessions:  # a session that failed outside any one request
                 if not task.cancelled() and task.exception() is not None:
                     exc = task.exception()
                     status, error = _failure(exc)
@@ -318,7 +322,8 @@ class _Soak:
             after = await self._counters(ops)
         return SoakRecord(outcomes=sorted(self.outcomes, key=lambda o: o.t_s), server_rss=self.server_rss,
                           client_rss=self.client_rss, rss_source=self.rss_source, elapsed_s=elapsed,
-                          counters_before=before, counters_after=after, retries=self.retries, server=server)
+                          counters_before=before, counters_after=after, retries=self.retries,
+                          server=dict(clients[0].metadata))
 
 
 async def run_soak(config: SoakConfig, frames: list[LoadFrame], png_frames: list[LoadFrame] | None = None,

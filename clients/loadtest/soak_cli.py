@@ -67,10 +67,20 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: the server gets SIGTERM when the soak dies, even by SIGKILL (a soak killed at a timeout)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 @contextlib.contextmanager
 def local_server(backbone: str, log: Path, ready_timeout_s: float):
     """`bluevla serve --backbone BACKBONE` on 127.0.0.1 and a free port; yields (URL, PID) once /readyz is 200;
-    stops it by its PID afterwards (SIGTERM, the drain; SIGKILL after 60 s)."""
+    stops it by its PID afterwards (SIGTERM, the drain; SIGKILL after 60 s), or the kernel does if the soak dies."""
     from bluevla.clients.policy_client import ServerUnavailable, wait_for_ready
 
     port = _free_port()
@@ -78,7 +88,8 @@ def local_server(backbone: str, log: Path, ready_timeout_s: float):
            "--port", str(port), "--log-level", "warning"]
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "ab") as sink:
-        proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=os.environ | {"HF_HUB_OFFLINE": "1"})
+        proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=os.environ | {"HF_HUB_OFFLINE": "1"},
+                                preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     url = f"http://127.0.0.1:{port}"
     try:
         try:
@@ -124,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from bluevla.clients.loadtest.report import write_json
     from bluevla.clients.loadtest.soak import SoakConfig, run_soak
     from bluevla.clients.loadtest.soak_report import build_report, format_summary
-    from bluevla.clients.policy_client import INFO_PATH, ServerUnavailable, http_base, wait_for_ready
+    from bluevla.clients.policy_client import INFO_PATH, ClientError, ServerUnavailable, http_base, wait_for_ready
 
     window_s = args.window_s
     warmup_s = min(window_s, args.minutes * 30.0) if args.warmup_s is None else args.warmup_s
@@ -158,6 +169,8 @@ def run(args: argparse.Namespace) -> int:
         progress, close = _progress_bar(config.duration_s) if not args.no_progress else (None, lambda: None)
         try:
             record = asyncio.run(run_soak(config, frames, as_png(frames), progress))
+        except ClientError as exc:  # a session could not connect before the traffic started
+            raise ValueError(f"--url: {exc}") from None
         finally:
             close()
     report = build_report({**asdict(config), "frames_source": source, "served_by_soak": bool(args.serve_backbone),

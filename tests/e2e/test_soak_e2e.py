@@ -30,7 +30,7 @@ RSS_FIELDS = {"source", "n", "failed", "first_mb", "peak_mb", "last_mb", "baseli
 def test_short_soak_against_its_own_tiny_server(tmp_path):
     out = tmp_path / "soak.json"
     run = subprocess.run([str(BLUEVLA), "soak", "--serve-backbone", "tiny", *ARGS, "--json", str(out)],
-                         capture_output=True, text=True, timeout=600, env=os.environ | {"HF_HUB_OFFLINE": "1"})
+                         capture_output=True, text=True, timeout=280, env=os.environ | {"HF_HUB_OFFLINE": "1"})
     assert out.is_file(), run.stderr[-3000:]
     report = json.loads(out.read_text())
     assert run.returncode == (0 if report["goals"]["pass"] else 1), run.stderr[-3000:]

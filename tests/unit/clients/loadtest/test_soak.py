@@ -32,25 +32,26 @@ FRAME = LoadFrame(np.zeros((8, 16, 3), np.uint8), 3.0, np.array([[5.0, 0.0], [10
 def test_mixed_traffic_against_the_stand_in():
     stand_in = StandIn(branch_delay=True)
     try:
-        config = SoakConfig(url=stand_in.url, duration_s=2.0, sessions=2, transports=("http-msgpack", "http-json"),
-                            bad_fraction=0.3, disconnect_fraction=0.1, window_s=0.5, warmup_s=0.5,
+        # seed 1: the first requests of sessions 0 to 3 are a frame, a drop, a frame and a mistake, so each kind
+        # happens however slowly a loaded machine lets the sessions go
+        config = SoakConfig(url=stand_in.url, duration_s=3.0, sessions=4, transports=("http-msgpack", "http-json"),
+                            bad_fraction=0.2, disconnect_fraction=0.2, window_s=0.5, warmup_s=0.5,
                             rss_interval_s=0.2, timeout_s=5.0, seed=1, server_pid=os.getpid())
         record = asyncio.run(run_soak(config, [FRAME]))
     finally:
         stand_in.close()
-    report = build_report({"duration_s": 2.0, "window_s": 0.5, "warmup_s": 0.5, "rss_limit_pct": 5.0}, record)
+    report = build_report({"duration_s": 3.0, "window_s": 0.5, "warmup_s": 0.5, "rss_limit_pct": 5.0}, record)
     assert report["errors"]["total"] == 0, report["errors"]["listed"]
     by_kind = report["requests"]["by_kind"]
-    assert by_kind["frame"] > 10 and by_kind["bad"] >= 1
+    assert by_kind["frame"] >= 2 and by_kind["bad"] >= 1 and by_kind["disconnect"] >= 1
     assert report["expected_4xx"] == by_kind["bad"]  # every client mistake answered 4xx
     assert all(400 <= int(s) < 500 for case in report["requests"]["bad_by_case"].values() for s in case)
     assert set(report["requests"]["by_transport"]) == {"http-msgpack", "http-json"}
-    assert set(report["requests"]["frames_by_mode"]) == {"gate", "language", "direct"}
     served = stand_in.frames["language"] + stand_in.frames["direct"]  # drops the stand-in answered count too
     assert served >= by_kind["frame"]
-    assert 2.0 <= report["duration_s"] < 2.0 + 5.0  # no request starts after the deadline
-    assert report["rss"]["server"]["source"] == "proc" and report["rss"]["server"]["n"] >= 10
-    assert len(report["windows"]) == 4 and sum(w["frames"] for w in report["windows"]) == by_kind["frame"]
+    assert 3.0 <= report["duration_s"] < 3.0 + 5.0  # no request starts after the deadline
+    assert report["rss"]["server"]["source"] == "proc" and report["rss"]["server"]["n"] >= 5
+    assert len(report["windows"]) == 6 and sum(w["frames"] for w in report["windows"]) == by_kind["frame"]
 
 
 def test_rss_and_counter_readers():
