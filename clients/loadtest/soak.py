@@ -184,15 +184,13 @@ class _Soak:
         fmt = "json" if transport == "http-json" else "msgpack"
         try:
             await client.infer({}, encoded=bad_request(case, fmt, frame))
-        except ServerError as exc:
-            if exc.status is not None and 400 <= exc.status < 500 and exc.status != 429:
-                self.outcomes.append(Outcome(t, transport, "bad", case, str(exc.status)))
-                return
-            status, error = _failure(exc)
-            self.outcomes.append(Outcome(t, transport, "bad", case, status, error, detail=str(exc)))
         except Exception as exc:
-            status, error = _failure(exc)
-            self.outcomes.append(Outcome(t, transport, "bad", case, status, error, detail=str(exc)))
+            code = exc.status if isinstance(exc, ServerError) else None
+            if code is not None and 400 <= code < 500 and code != 429:  # refused as a client mistake: expected
+                self.outcomes.append(Outcome(t, transport, "bad", case, str(code)))
+            else:
+                status, error = _failure(exc)
+                self.outcomes.append(Outcome(t, transport, "bad", case, status, error, detail=str(exc)))
         else:
             self.outcomes.append(Outcome(t, transport, "bad", case, "200", "bad_request_accepted"))
 
