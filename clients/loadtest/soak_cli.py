@@ -127,7 +127,7 @@ def _progress_bar(duration_s: float):
 
 def run(args: argparse.Namespace) -> int:
     import asyncio
-    from dataclasses import asdict
+    from dataclasses import asdict, replace
 
     import httpx
 
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
             log = Path(args.serve_log or (Path(args.json).with_suffix(".serve.log") if args.json else
                                           Path(tempfile.mkdtemp(prefix="bluevla-soak-")) / "serve.log"))
             url, pid = stack.enter_context(local_server(args.serve_backbone, log, args.ready_timeout))
-            config = SoakConfig(**{**asdict(config), "url": url, "server_pid": pid})
+            config = replace(config, url=url, server_pid=pid)
         try:
             wait_for_ready(config.url, args.ready_timeout)
         except ServerUnavailable as exc:
@@ -173,8 +173,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--url: {exc}") from None
         finally:
             close()
-    report = build_report({**asdict(config), "frames_source": source, "served_by_soak": bool(args.serve_backbone),
-                           "serve_backbone": args.serve_backbone}, record)
+    report = build_report({**asdict(config), "frames_source": source, "serve_backbone": args.serve_backbone}, record)
     print(format_summary(report))
     if args.json:
         write_json(report, args.json)
