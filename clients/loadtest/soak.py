@@ -5,10 +5,11 @@ JSON, WebSocket) through the real clients and cycles through the modes (gate, la
 seeded draw makes it, with `bad_fraction`, a client mistake on the session's own connection (a malformed body,
 a field of the wrong type or shape, a missing image: a 4xx is expected and counted as such, anything else is an
 error), with `disconnect_fraction` a language frame on a fresh connection that is closed 5–200 ms after the send
-(the server should cancel it and count a disconnect), and otherwise a frame. No session starts a request after the
-deadline; one in flight then has its reply timeout to finish, and whatever is left `timeout_s + 10` s after the
-deadline is cut and counted as an error. The server's RSS comes from /proc/PID/status when its PID is known
-(a server this machine runs), else from its /metrics (`process_resident_memory_bytes`).
+(the server should cancel it and count a disconnect), and otherwise a frame. The clock starts once every session
+has its connection open. No session starts a request after the deadline; one in flight then has its reply timeout
+to finish, and whatever is left `timeout_s + 10` s after the deadline is cut and counted as an error. The server's
+RSS comes from /proc/PID/status when its PID is known (a server this machine runs), else from its /metrics
+(`process_resident_memory_bytes`).
 """
 
 from __future__ import annotations
