@@ -19,7 +19,10 @@ SOAK_S, WINDOW_S = 18.0, 6.0
 # mistake, so both happen however slow the machine is
 ARGS = ["--minutes", str(SOAK_S / 60), "--sessions", "4", "--window-s", str(WINDOW_S), "--warmup-s", str(WINDOW_S),
         "--rss-interval-s", "1", "--bad-fraction", "0.2", "--disconnect-fraction", "0.2", "--seed", "1",
-        "--ready-timeout", "200", "--no-progress"]  # a server not ready in 200 s: the soak says so and stops it
+        "--no-progress",
+        # bounded below the subprocess timeout (280 s), so even a starved machine ends in the soak's own cleanup
+        # (the server stopped by its PID): ready 120 + traffic 18 + one reply 45 + 10 + the server's stop 60 s
+        "--ready-timeout", "120", "--timeout", "45"]
 TOP_LEVEL = {"config", "server", "duration_s", "planned_duration_s", "requests", "expected_4xx", "disconnects",
              "errors", "latency_ms", "server_latency_ms", "retries", "server_counters", "rss", "windows",
              "latency_drift", "goals"}
