@@ -24,7 +24,7 @@ drive() {  # drive <mode> <label> <routes> <scenario>...: at most two sims at on
     PIDS="$PIDS $!"
     if [ $(echo $PIDS | wc -w) -ge 2 ]; then wait $PIDS; PIDS=""; fi
   done
-  wait $PIDS
+  [ -z "$PIDS" ] || wait $PIDS  # a bare `wait` would wait for the server too
   for scenario in "$@"; do
     [ -f $OUT/$label/$scenario-$mode/results.json ] && bluevla analyze results \
       $OUT/$label/$scenario-$mode/results.json --json $OUT/$label/$scenario-$mode/analysis.json > /dev/null 2>&1
