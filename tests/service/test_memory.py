@@ -160,10 +160,17 @@ def test_a_websocket_client_pushing_big_messages_is_held_back_by_tcp(live):
 
 
 def test_a_websocket_message_over_the_body_limit_closes_with_1009(live):
-    url, _ = live
+    url, held = live
+    held.infer_may_run.set()
     with websockets.sync.client.connect(url, max_size=None, compression=None) as ws:
         ws.recv()
         with pytest.raises(ConnectionClosedError) as closed:  # raised by the send, or by the recv after it
             ws.send(b"\x00" * (WS_LIMIT + 1))
             ws.recv(timeout=30)
-    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009  # message too big
+    # The server closes with 1009 (message too big) mid-message; when the client is still sending, the server's
+    # TCP reset can discard that close frame before the client reads it, so it may arrive or not: never another.
+    assert closed.value.rcvd is None or closed.value.rcvd.code == 1009
+    with websockets.sync.client.connect(url, max_size=None, compression=None) as ws:  # and the next one is served
+        ws.recv()
+        ws.send(msgpack_body(FRAME, frame=7))
+        assert P.unpackb(ws.recv(timeout=120))["frame"] == 7
