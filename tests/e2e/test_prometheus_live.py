@@ -177,8 +177,9 @@ def test_activation_ratio_rules_match_the_traffic(prometheus, traffic) -> None:
 def test_fps_rule_counts_the_frames_of_the_last_minute(prometheus, traffic) -> None:
     frames = LANGUAGE_FRAMES + DIRECT_FRAMES
     per_minute = 60 * _recorded(prometheus, "job:bluevla_fps:rate1m", job="bluevla")
-    # rate() extrapolates to the window's end by at most one scrape interval past the last sample
-    assert frames <= per_minute <= frames * 1.25, per_minute
+    # rate() extrapolates the sampled span by up to 1.1 scrape intervals at each end; with a few seconds of traffic
+    # that is up to ~30 % more (a clean-clone run measured 6.37 for 5 frames)
+    assert frames <= per_minute <= frames * 1.5, per_minute
 
 
 def test_latency_quantile_rules_match_the_server_histograms(prometheus, traffic) -> None:

@@ -153,7 +153,9 @@ def test_a_websocket_client_pushing_big_messages_is_held_back_by_tcp(live):
         held.infer_may_run.set()
         replies = [ws.recv(timeout=120) for _ in range(11)]
         pusher.join(60)
-    assert stalled_at <= 5, stalled_at  # one in the session, one in uvicorn, the rest in socket buffers
+    # one in the session, one in uvicorn, the rest in loopback socket buffers (their size varies: 6 seen); without
+    # backpressure all 10 go through at once
+    assert stalled_at <= 7, stalled_at
     assert rss.grown < BOUND_MB, rss.grown
     assert P.unpackb(replies[0])["frame"] == 0
     assert all(json.loads(r)["error"]["field"] == "speed" for r in replies[1:]) and len(sent) == 10
