@@ -5,10 +5,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -61,52 +57,21 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Linux: the server gets SIGTERM when the soak dies, even by SIGKILL (a soak killed at a timeout)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 @contextlib.contextmanager
 def local_server(backbone: str, log: Path, ready_timeout_s: float):
     """`bluevla serve --backbone BACKBONE` on 127.0.0.1 and a free port; yields (URL, PID) once /readyz is 200;
     stops it by its PID afterwards (SIGTERM, the drain; SIGKILL after 60 s), or the kernel does if the soak dies."""
-    from bluevla.clients.policy_client import ServerUnavailable, wait_for_ready
+    from bluevla.clients.serve_process import ServeProcess
 
-    port = _free_port()
-    cmd = [sys.executable, "-m", "bluevla.service.cli", "serve", "--backbone", backbone, "--host", "127.0.0.1",
-           "--port", str(port), "--log-level", "warning"]
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "ab") as sink:
-        proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=os.environ | {"HF_HUB_OFFLINE": "1"},
-                                preexec_fn=_die_with_parent if sys.platform == "linux" else None)
-    url = f"http://127.0.0.1:{port}"
+    server = ServeProcess(["--backbone", backbone, "--log-level", "warning"], log, ready_timeout_s=ready_timeout_s)
     try:
-        try:
-            wait_for_ready(url, ready_timeout_s)
-        except ServerUnavailable as exc:
-            code = proc.poll()
-            raise ValueError(f"--serve-backbone {backbone}: "
-                             f"{'exited with ' + str(code) if code is not None else exc}; its log: {log}") from None
-        yield url, proc.pid
+        server.start()
+    except RuntimeError as exc:
+        raise ValueError(f"--serve-backbone {backbone}: {exc}") from None
+    try:
+        yield server.url, server.proc.pid
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+        server.stop()
 
 
 def _progress_bar(duration_s: float):

@@ -1,4 +1,4 @@
-"""The loop's moving parts: `bluevla serve` subprocesses, and one closed-loop episode per folder, resumable.
+"""The loop's moving parts: one closed-loop episode per folder, resumable (servers: clients/serve_process.py).
 
 Each episode (phase, config, scenario, seed, route) is one `bluevla sim` run of one route (the runner API, in
 process) in its own folder, `OUT/<phase>/<config>/<scenario>/s<seed>/r<route>/`. The runner writes results.json,
@@ -11,14 +11,11 @@ earlier, interrupted attempt (`loop_labels`).
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from bluevla.clients.serve_process import ServeProcess, free_port
 
 STARTED = "started.json"
 SUMMARY = "summary.json"
@@ -106,99 +103,6 @@ def read_stats(folder: Path) -> EpisodeStats:
         language_frames=sum(bool(s["language"]) for s in steps),
         model_ms=[float(s["server_ms"]) for s in steps],
         loop_ms=[float(s.get("loop_ms", float("nan"))) for s in steps])
-
-
-# ---------------------------------------------------------------- bluevla serve subprocesses
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Linux: the server gets SIGTERM (and drains, flushing its recorded features) if the loop dies."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-class ServeProcess:
-    """`bluevla serve ARGS` on 127.0.0.1 and a free port, its output in `log`; a context manager that waits for
-    /readyz on entry and stops the process by its PID on exit (SIGTERM, then SIGKILL after `stop_timeout_s`)."""
-
-    def __init__(self, args: list[str], log: Path, *, ready_timeout_s: float = 600.0, stop_timeout_s: float = 60.0):
-        self.args, self.log = list(args), Path(log)
-        self.ready_timeout_s, self.stop_timeout_s = ready_timeout_s, stop_timeout_s
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-        self.ready_s: float | None = None  # seconds from start to /readyz 200
-
-    def __enter__(self) -> ServeProcess:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def start(self) -> None:
-        import httpx
-
-        cmd = [sys.executable, "-m", "bluevla.service.cli", "serve", *self.args, "--host", "127.0.0.1",
-               "--port", str(self.port)]
-        self.log.parent.mkdir(parents=True, exist_ok=True)
-        started = time.monotonic()
-        with open(self.log, "ab") as sink:
-            sink.write(f"$ {' '.join(cmd)}\n".encode())
-            sink.flush()
-            self.proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT,
-                                         env=os.environ | {"HF_HUB_OFFLINE": "1"},
-                                         preexec_fn=_die_with_parent if sys.platform == "linux" else None)
-        try:
-            with httpx.Client(base_url=self.url, timeout=5.0, trust_env=False) as client:
-                while True:
-                    if self.proc.poll() is not None:
-                        raise RuntimeError(f"bluevla serve {' '.join(self.args)} exited with {self.proc.returncode} "
-                                           f"before it was ready; its log: {self.log}\n{self.log_tail()}")
-                    if time.monotonic() - started > self.ready_timeout_s:
-                        raise RuntimeError(f"bluevla serve {' '.join(self.args)} not ready after "
-                                           f"{self.ready_timeout_s:.0f} s; its log: {self.log}")
-                    try:
-                        if client.get("/readyz").status_code == 200:
-                            break
-                    except httpx.TransportError:
-                        pass  # not listening yet
-                    time.sleep(0.2)
-        except BaseException:
-            self.stop()
-            raise
-        self.ready_s = time.monotonic() - started
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def log_tail(self, lines: int = 15) -> str:
-        try:
-            return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
-
-    def stop(self) -> None:
-        """SIGTERM by PID (the server drains and flushes its recorder), SIGKILL if it outlives the timeout."""
-        proc, self.proc = self.proc, None
-        if proc is None or proc.poll() is not None:
-            return
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(self.stop_timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
 
 
 def serve_args(backbone: str, *, device: str | None = None, extra: list[str] | None = None) -> list[str]:
