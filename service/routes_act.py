@@ -32,17 +32,23 @@ from bluevla.service.worker import Job
 router = APIRouter()
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+async def _read_body(request: Request, limit: int, timeout_s: float) -> bytes:
+    """The whole body, within `limit` bytes and `timeout_s` seconds (a body trickled in at 10 B/s is refused with
+    408 naming body, not waited for: the headers' own bound is in service/connections.py)."""
     declared = request.headers.get("content-length", "")
     if declared.isascii() and declared.isdigit():  # str.isdigit alone takes "²", which int() refuses
         check_size(int(declared), limit)  # refuse before reading a byte
     body = bytearray()
     try:
-        async for chunk in request.stream():
-            body += chunk
-            check_size(len(body), limit)
+        async with asyncio.timeout(timeout_s):
+            async for chunk in request.stream():
+                body += chunk
+                check_size(len(body), limit)
     except ClientDisconnect:  # the client left halfway through its body
         raise ClientGone() from None
+    except TimeoutError:
+        raise ProtocolError("body_timeout", f"{len(body)} bytes arrived in {timeout_s:g} s, not the whole body "
+                                            "(--body-timeout-s)", field="body", status=408) from None
     return bytes(body)
 
 
@@ -54,6 +60,8 @@ async def _http_disconnect(request: Request) -> None:
 
 def _error_response(state: Any, exc: BaseException, rid: str) -> JSONResponse:
     status, body, headers = describe_error(state, exc, rid)
+    if status == 408:  # the rest of a body that took too long may still be coming: not a next request
+        headers = {**headers, "Connection": "close"}
     return JSONResponse(body, status_code=status, headers={"X-Request-ID": rid, **headers})
 
 
@@ -77,7 +85,7 @@ async def act(request: Request) -> Response:
         stream = _wants_stream(request)
         header_deadline = parse_deadline_header(request.headers.get("x-deadline-ms"))
         binary = body_is_msgpack(request.headers.get("content-type"))
-        body = await _read_body(request, state.settings.max_body_bytes)
+        body = await _read_body(request, state.settings.max_body_bytes, state.settings.body_timeout_s)
         obs = parse_body(body, state.settings, binary=binary)
         del body
         loop = asyncio.get_running_loop()

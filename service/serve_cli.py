@@ -34,6 +34,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="refuse a frame that cannot start within this many ms (503 deadline_exceeded) [off]")
     p.add_argument("--drain-timeout-s", dest="drain_timeout_s", type=float,
                    help="on SIGTERM, seconds for queued and running frames to finish before the rest get 503 [30]")
+    p.add_argument("--max-connections", dest="max_connections", type=int,
+                   help="open HTTP and WebSocket connections; one more is answered 503 and closed [100]")
+    p.add_argument("--header-timeout-s", dest="header_timeout_s", type=float,
+                   help="seconds for a request's line and headers to arrive, else 408 and the connection closed [10]")
+    p.add_argument("--body-timeout-s", dest="body_timeout_s", type=float,
+                   help="seconds for a request's whole body to arrive after its headers, else 408 naming body [30]")
+    p.add_argument("--keep-alive-timeout-s", dest="keep_alive_timeout_s", type=float,
+                   help="seconds an idle keep-alive connection stays open [5]")
     p.add_argument("--record", type=Path, metavar="DIR", help="record gate features of served frames to DIR")
     p.add_argument("--record-mode", dest="record_mode", choices=("all", "opt-in"),
                    help="record every frame, or only observations with record: true [all]")
@@ -48,12 +56,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=serve)
 
 
-def uvicorn_config(app: Any, settings: Any) -> Any:
-    """uvicorn's config for `app`: the WebSocket limits that bound memory per connection, the drain's grace."""
+def uvicorn_config(app: Any, settings: Any, *, http_base: type | None = None) -> Any:
+    """uvicorn's config for `app`: the bounds on slow and surplus clients, the WebSocket limits that bound memory
+    per connection, the drain's grace. `http_base`: uvicorn's HTTP protocol class to guard (default: its own
+    choice, httptools when installed, else h11)."""
     import uvicorn
+
+    from bluevla.service.connections import protocol_for
 
     return uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level,
+        # the connection cap and the header timeout (uvicorn has neither); keep-alive is uvicorn's own timer
+        http=protocol_for(settings, app, http_base), timeout_keep_alive=settings.keep_alive_timeout_s,
         # a message above the body limit closes the connection (1009) before it is buffered whole; the session
         # reads one message ahead at most, and uvicorn stops reading the socket while it holds one more
         # (max_queue matters for its legacy websockets implementation), so a client pushing faster than frames

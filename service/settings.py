@@ -36,6 +36,11 @@ class Settings(BaseSettings):
     # server-wide bound, only the clients' own deadlines (X-Deadline-Ms, deadline_ms)
     max_queue_delay_ms: float | None = Field(None, gt=0)
     drain_timeout_s: float = Field(30.0, ge=0)  # on SIGTERM: time for queued and running frames to finish
+    # slow and surplus clients (service/connections.py): each bound closes what a client holds open
+    max_connections: int = Field(100, ge=1)  # open HTTP + WebSocket connections; the next gets 503 and a close
+    header_timeout_s: float = Field(10.0, gt=0)  # request line + headers, from connect or the first byte (408)
+    body_timeout_s: float = Field(30.0, gt=0)  # the whole body, from the end of the headers (408 naming body)
+    keep_alive_timeout_s: float = Field(5.0, gt=0)  # an idle keep-alive connection is closed after this
     log_level: str = "info"
 
     # access (service/security.py)

@@ -33,7 +33,7 @@ from bluevla.service.worker import DeadlineExceeded, Job, NotReady, QueueFull, S
 
 log = logging.getLogger("bluevla.transport")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
-REJECTED_KINDS = ("body_too_large", "image_too_large", "unsupported_media_type")  # rejections, not errors
+REJECTED_KINDS = ("body_too_large", "body_timeout", "image_too_large", "unsupported_media_type")  # not errors
 
 
 class ClientGone(Exception):

@@ -10,16 +10,13 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import pytest
-import uvicorn
 import websockets.sync.client
 from fastapi.testclient import TestClient
 from websockets.exceptions import ConnectionClosedError
 
 from bluevla.clients import protocol as P
 from bluevla.service.app import create_app
-from bluevla.service.serve_cli import uvicorn_config
 from bluevla.service.settings import Settings
 
 from bad_inputs import jpeg_declaring, png_of_zeros
@@ -30,6 +27,7 @@ from serve_support import (
     HeldPolicy,
     camera_frame,
     free_port,
+    live_server,
     msgpack_body,
     until,
     wait_ready,
@@ -115,18 +113,11 @@ def live(tiny_policy):
     held on demand; yields (ws URL, HeldPolicy)."""
     held = HeldPolicy(tiny_policy)
     settings = Settings(port=free_port(), max_body_bytes=WS_LIMIT, log_level="warning")
-    server = uvicorn.Server(uvicorn_config(create_app(settings, held), settings))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    try:
-        until(lambda: server.started, 60)
-        with httpx.Client(base_url=f"http://127.0.0.1:{settings.port}", trust_env=False) as http:
-            wait_ready(http)
-        yield f"ws://127.0.0.1:{settings.port}/v1/ws", held
-    finally:
-        held.infer_may_run.set()
-        server.should_exit = True
-        thread.join(30)
+    with live_server(create_app(settings, held), settings) as base:
+        try:
+            yield base.replace("http://", "ws://") + "/v1/ws", held
+        finally:
+            held.infer_may_run.set()  # before the server stops: its shutdown waits for the held frame
 
 
 def test_a_websocket_client_pushing_big_messages_is_held_back_by_tcp(live):

@@ -55,3 +55,18 @@ def test_memory_limits_come_from_flags_and_environment(monkeypatch):
     assert Settings().max_image_pixels == 16_000_000
     config = serve_cli.uvicorn_config(object(), s)  # the WebSocket message limit is the body limit, not 4x
     assert (config.ws_max_size, config.ws_max_queue) == (65536, 1)
+
+
+def test_slow_client_bounds_come_from_flags_and_environment(monkeypatch):
+    assert (Settings().max_connections, Settings().header_timeout_s, Settings().body_timeout_s,
+            Settings().keep_alive_timeout_s) == (100, 10.0, 30.0, 5.0)
+    monkeypatch.setenv("BLUEVLA_HEADER_TIMEOUT_S", "2.5")
+    monkeypatch.setenv("BLUEVLA_MAX_CONNECTIONS", "7")
+    s = settings_from_args(_parse(["--max-connections", "9", "--body-timeout-s", "4", "--keep-alive-timeout-s",
+                                   "0.5"]))
+    assert (s.max_connections, s.header_timeout_s, s.body_timeout_s, s.keep_alive_timeout_s) == (9, 2.5, 4.0, 0.5)
+    config = serve_cli.uvicorn_config(object(), s)
+    assert config.timeout_keep_alive == 0.5 and config.http.__name__.startswith("Guarded")
+    monkeypatch.setenv("BLUEVLA_HEADER_TIMEOUT_S", "0")
+    with pytest.raises(ValueError, match="--header-timeout-s / BLUEVLA_HEADER_TIMEOUT_S"):
+        serve_cli.serve(_parse([]))

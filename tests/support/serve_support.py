@@ -107,6 +107,28 @@ class HeldPolicy:
         return getattr(self._policy, name)
 
 
+@contextlib.contextmanager
+def live_server(app: Any, settings: Any, **config: Any):
+    """A real uvicorn server for `app` with `bluevla serve`'s config (`config`: uvicorn_config's keywords) on
+    loopback port `settings.port`, in a thread of this process; yields its base URL once /readyz is 200."""
+    import uvicorn
+
+    from bluevla.service.serve_cli import uvicorn_config
+
+    server = uvicorn.Server(uvicorn_config(app, settings, **config))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{settings.port}"
+    try:
+        until(lambda: server.started, 60)
+        with httpx.Client(base_url=base, trust_env=False) as http:
+            wait_ready(http)
+        yield base
+    finally:
+        server.should_exit = True
+        thread.join(30)
+
+
 # --- real `bluevla serve` processes (e2e tests) ---
 
 BLUEVLA = Path(sys.executable).with_name("bluevla")
