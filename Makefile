@@ -9,7 +9,7 @@ PORT   ?= 8000
 # serve + toolkit + sim + loadtest for the product; ray and test for the suite (ray: ~80 MB, a minute more)
 EXTRAS := serve,toolkit,sim,loadtest,ray,test
 
-.PHONY: venv serve test test-fast lint bench clean
+.PHONY: venv serve test test-fast fuzz lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,11 @@ test: lint
 # unit tests only (models, clients, deploy files): under a minute
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q tests/unit
+
+# schemathesis over the OpenAPI document against a real server on loopback: no 5xx, nothing undocumented
+FUZZ_EXAMPLES ?= 100
+fuzz: $(STAMP)
+	BLUEVLA_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q -s tests/service/test_fuzz.py
 
 bench: $(STAMP)
 	$(BIN)/bluevla bench-model --backbone tiny --frames 3 --json runs/bench_model_tiny.json

@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from bluevla.clients.protocol import ServerMetadata, error_to_wire
 from bluevla.models.types import Policy
+from bluevla.service import openapi
 from bluevla.service.metrics import ServiceMetrics
 from bluevla.service.security import AccessGuard
 from bluevla.service.settings import Settings
@@ -113,7 +114,10 @@ def create_app(
         finally:
             worker.stop()
 
-    app = FastAPI(title="bluevla", summary="Gated VLA driving decisions", lifespan=lifespan)
+    app = FastAPI(title="bluevla", summary="Gated VLA driving decisions", lifespan=lifespan,
+                  description="HTTP endpoints of bluevla serve (docs/service.md). `/v1/ws` speaks openpi's "
+                              "WebSocket policy protocol and is not described here.")
+    openapi.install(app)
     app.state.service = state
     key = settings.api_key.get_secret_value() if settings.api_key is not None else None
     app.add_middleware(AccessGuard, api_key=key, protect_metrics=settings.protect_metrics,

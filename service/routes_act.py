@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.requests import ClientDisconnect
 
 from bluevla.clients.protocol import CONTENT_TYPE_MSGPACK, ProtocolError, branch_name, packb
+from bluevla.service.openapi import ACT_REQUEST, ACT_RESPONSES
 from bluevla.service.transport import (
     ClientGone,
     body_is_msgpack,
@@ -75,9 +76,10 @@ def _wants_stream(request: Request) -> bool:
     raise ProtocolError("invalid_field", f"must be true or false, got {ascii(raw[:40])}", field="stream")
 
 
-@router.post("/v1/act")
+@router.post("/v1/act", responses=ACT_RESPONSES, openapi_extra=ACT_REQUEST)
 async def act(request: Request) -> Response:
-    """One observation in, one decision out."""
+    """One observation in, one decision out: JSON (image base64) or msgpack (openpi's msgpack-numpy), the reply
+    in the request's format. Every refusal is the error body naming the field."""
     received = time.monotonic()
     state = request.app.state.service
     rid = request_id(request.headers.get("x-request-id"))

@@ -4,9 +4,12 @@ and what is being served."""
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from bluevla.clients.protocol import error_to_wire
+from bluevla.service.openapi import JSON, errors
+
+_READINESS = {"content": {JSON: {"schema": {"$ref": "#/components/schemas/Readiness"}}}}
 
 router = APIRouter()
 
@@ -17,7 +20,9 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", responses={200: {"description": "ready", **_READINESS},
+                                   503: {"description": "loading, failed (with the reason) or draining; with "
+                                                        "Retry-After", **_READINESS}})
 async def readyz(request: Request) -> JSONResponse:
     """200 once the policy is loaded and a warm-up frame has run through every branch."""
     state = request.app.state.service
@@ -33,14 +38,17 @@ async def readyz(request: Request) -> JSONResponse:
     return JSONResponse(body, status_code=503, headers={"Retry-After": str(state.settings.retry_after_s)})
 
 
-@router.get("/metrics")
+@router.get("/metrics", response_class=PlainTextResponse, responses={
+    200: {"description": "Prometheus text exposition", "content": {"text/plain": {"schema": {"type": "string"}}}},
+    **errors(401)})
 async def metrics(request: Request) -> Response:
     """Prometheus text exposition of this app's registry."""
     payload, content_type = request.app.state.service.metrics.render()
     return Response(payload, media_type=content_type)
 
 
-@router.get("/v1/info")
+@router.get("/v1/info", responses={200: {"content": {JSON: {"schema": {"type": "object"}}}},
+                                   **errors(401, 503, said={503: "not_ready: still loading or warming up"})})
 async def info(request: Request) -> JSONResponse:
     """Backbone preset and sizes, gate kind, file sha256 and threshold, protocol version, service limits."""
     state = request.app.state.service

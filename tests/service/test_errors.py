@@ -10,13 +10,14 @@ import re
 import pytest
 
 from bluevla.clients import protocol as P
+from bluevla.service.openapi import ACT_RESPONSES, Error
 
 from bad_inputs import http_cases, ws_cases
 from serve_support import LIMIT_BYTES, MSGPACK, camera_frame, msgpack_body, scrape, value
 
 FRAME = camera_frame(0)
 HTTP_CASES = http_cases(FRAME, LIMIT_BYTES)
-REJECTED = ("unsupported_media_type", "body_too_large", "image_too_large")
+REJECTED = ("unsupported_media_type", "body_too_large", "body_timeout", "image_too_large")
 ROUTING = ("not_found", "method_not_allowed")  # refused before any route: not counted, like 401 and 403
 _ADDRESS = re.compile(r"0x[0-9a-fA-F]{6,}|object at|Traceback")
 
@@ -28,6 +29,7 @@ def _counted(samples: dict, kind: str) -> float:
 
 
 def _check_error(error: dict, status: int, kind: str, field: str | None, name: str) -> None:
+    Error.model_validate({"error": error})  # the documented error body (service/openapi.py), its kinds too
     assert 400 <= error["status"] < 500 and error["status"] == status, (name, error)
     assert (error["kind"], error["field"]) == (kind, field), (name, error)
     message = error["message"]
@@ -47,6 +49,8 @@ def test_http_bad_request_is_named_counted_and_harmless(client, case):
     body = iter(case.body) if isinstance(case.body, list) else case.body
     r = client.request(case.method, case.path, content=body, headers=case.headers)
     assert r.status_code == case.status, (case.name, r.text)
+    if (case.method, case.path) == ("POST", "/v1/act"):
+        assert case.status in ACT_RESPONSES, case.name  # every status it answers is in the OpenAPI document
     _check_error(r.json()["error"], case.status, case.kind, case.field, case.name)
     after = scrape(client.get("/metrics").text)
     assert _counted(after, case.kind) == _counted(before, case.kind) + (case.kind not in ROUTING)

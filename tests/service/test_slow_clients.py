@@ -18,26 +18,13 @@ import pytest
 from bluevla.service.app import create_app
 from bluevla.service.settings import Settings
 
-from serve_support import MSGPACK, camera_frame, free_port, live_server, msgpack_body, scrape, value
+from serve_support import MSGPACK, Prewarmed, camera_frame, free_port, live_server, msgpack_body, scrape, value
 
 HEADER_S = BODY_S = 1.0  # short bounds, so each test takes seconds
 KEEP_ALIVE_S = 0.5
 MAX_CONNECTIONS = 32
 SLACK_S = 3.0  # a closed connection must be seen closed within its bound plus this (a loaded 2-core machine)
 BODY = msgpack_body(camera_frame(3))
-
-
-class Prewarmed:
-    """The real policy without the warm-up frames (seconds here): these tests are about connections."""
-
-    def __init__(self, policy: Any):
-        self._policy = policy
-
-    def warmup(self) -> None:
-        pass
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._policy, name)
 
 
 def _bases() -> list[Any]:

@@ -129,6 +129,19 @@ def live_server(app: Any, settings: Any, **config: Any):
         thread.join(30)
 
 
+class Prewarmed:
+    """The real policy without the warm-up frames (seconds on this machine), for tests about the server around it."""
+
+    def __init__(self, policy: Any):
+        self._policy = policy
+
+    def warmup(self) -> None:
+        pass
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._policy, name)
+
+
 # --- real `bluevla serve` processes (e2e tests) ---
 
 BLUEVLA = Path(sys.executable).with_name("bluevla")
