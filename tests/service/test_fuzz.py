@@ -26,11 +26,11 @@ from schemathesis.specs.openapi.checks import (  # noqa: E402
     status_code_conformance,
 )
 
-from bluevla.clients.protocol import MSGPACK_CONTENT_TYPES  # noqa: E402
+from bluevla.clients.protocol import MSGPACK_CONTENT_TYPES, encode_png, image_to_base64  # noqa: E402
 from bluevla.service.app import create_app  # noqa: E402
 from bluevla.service.settings import Settings  # noqa: E402
 
-from serve_support import Prewarmed, free_port, live_server  # noqa: E402
+from serve_support import TARGET_POINTS, Prewarmed, camera_frame, free_port, live_server  # noqa: E402
 
 EXAMPLES = int(os.environ.get("BLUEVLA_FUZZ_EXAMPLES", "25"))
 SEEN: collections.Counter = collections.Counter()  # (operation, media type, status[, 5xx kind]) → cases
@@ -130,3 +130,17 @@ def test_every_answer_is_documented_and_none_is_a_5xx(case, server):
     response = case.call_and_validate(base_url=server, checks=CHECKS, timeout=60)
     kind = _error_kind(response) if response.status_code >= 500 else None
     SEEN[(case.operation.label, case.media_type or "-", response.status_code, *([kind] if kind else []))] += 1
+
+
+@pytest.mark.parametrize("media_type", ["application/msgpack", "application/json"])
+@pytest.mark.parametrize("stream", [None, "true"])
+def test_a_real_frame_in_each_format_is_answered_as_documented(server, media_type, stream):
+    """The generated bodies rarely carry an image that decodes: one real frame per format, so the msgpack reply
+    (through the deserializer above) and the event stream are checked against their schemas too."""
+    png = encode_png(camera_frame(5))
+    body = {"image": png if "msgpack" in media_type else image_to_base64(png), "speed": 4.0,
+            "target_points": TARGET_POINTS, "mode": "direct", "frame": 1}
+    case = schema["/v1/act"]["POST"].Case(body=body, media_type=media_type, query={"stream": stream} if stream else {})
+    response = case.call_and_validate(base_url=server, checks=CHECKS, timeout=60)
+    assert response.status_code == 200, response.text
+    SEEN[("POST /v1/act (a real frame)", media_type, response.status_code)] += 1

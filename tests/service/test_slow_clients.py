@@ -88,6 +88,9 @@ def _error_of(response: bytes) -> tuple[int, dict]:
 
 def test_slow_headers_and_a_slow_body_are_dropped_while_a_good_client_is_served(server):
     with httpx.Client(base_url=server, timeout=60, trust_env=False) as http:
+        started = time.monotonic()
+        assert http.post("/v1/act", content=BODY, headers=MSGPACK).status_code == 200
+        alone_s = time.monotonic() - started  # the same frame with no slow client around, for the report
         before = scrape(http.get("/metrics").text)
         silent = [_connect(server) for _ in range(10)]  # connect, send nothing
         slowloris = [_connect(server) for _ in range(10)]  # a request line, then a header byte every 0.1 s
@@ -125,8 +128,9 @@ def test_slow_headers_and_a_slow_body_are_dropped_while_a_good_client_is_served(
         before, "bluevla_requests_rejected_total", reason="header_timeout") == 20
     assert value(after, "bluevla_requests_rejected_total", reason="body_timeout") - value(
         before, "bluevla_requests_rejected_total", reason="body_timeout") == 1
-    print(f"\nslow connections closed after {max(t for t, _ in closed.values()):.2f} s at most; good frame "
-          f"{good['seconds']:.2f} s, /healthz {1000 * good['healthz_s']:.0f} ms meanwhile")
+    print(f"\nslow connections closed after {min(t for t, _ in closed.values()):.2f}–"
+          f"{max(t for t, _ in closed.values()):.2f} s; good frame {good['seconds']:.2f} s meanwhile "
+          f"({alone_s:.2f} s alone), /healthz {1000 * good['healthz_s']:.0f} ms")
 
 
 def test_connections_past_the_cap_are_refused_at_once_and_the_cap_frees(server):
