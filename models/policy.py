@@ -17,6 +17,7 @@ import torch
 
 from bluevla.models import __version__
 from bluevla.models.backbone import SimLingoBackbone
+from bluevla.models.batching import DecodeBatch
 from bluevla.models.decoders import Generation, generate_cached
 from bluevla.models.gate import Gate, GateContext, check_gate_fits
 from bluevla.models.prefill import Prefill, fused_prefill
@@ -58,6 +59,20 @@ class PromptInputs:
     target_points: torch.Tensor  # (2, 2) ego frame metres
 
 
+@dataclass
+class FrameRun:
+    """One frame between its gate decision and its Decision: what `finish` (and a batched decode) needs."""
+
+    frame: Frame
+    clock: _Stopwatch
+    inputs: PromptInputs
+    prefill: Prefill
+    hidden: np.ndarray  # (d,) the gate's input
+    prob: float
+    language: bool
+    generation: Generation | None = None  # the text and the queries after it, once generated
+
+
 class Policy:
     """A frozen backbone + a gate. `infer` is synchronous and not thread-safe: one worker owns a policy."""
 
@@ -92,51 +107,107 @@ class Policy:
         on_token: OnToken | None = None,
         cancelled: Callable[[], bool] | None = None,
     ) -> Decision:
-        clock = _Stopwatch()
-        inputs = self._inputs(frame)
-        clock.lap("preprocess")
-        raise_if_cancelled(cancelled)
+        """One frame from start to finish: `begin`, the whole text when the gate picked language, `finish`."""
+        run = self.begin([frame], on_gate=[on_gate], cancelled=[cancelled])[0]
+        if isinstance(run, BaseException):
+            raise run
+        if run.language:
+            run.generation = self._generate(run.prefill, on_token=on_token, cancelled=cancelled)
+            run.clock.lap("decode_language")
+        return self.finish(run)
 
-        embeds = self._embed(inputs)  # (t, d)
-        clock.lap("vision")
-        raise_if_cancelled(cancelled)
+    @torch.inference_mode()
+    def begin(
+        self,
+        frames: list[Frame],
+        *,
+        on_gate: list[OnGate | None] | None = None,
+        cancelled: list[Callable[[], bool] | None] | None = None,
+    ) -> list[FrameRun | BaseException]:
+        """Frames up to the gate's decision: preprocess, vision, the fused prefill, the gate. The vision tower
+        runs once for all frames whose tiles have the same shape (every tile is its own image to the tower, so
+        this changes no result); the prefill runs per frame (prompt lengths differ). A frame whose input is bad
+        or whose client left comes back as its exception, and the others go on."""
+        n = len(frames)
+        on_gate = on_gate or [None] * n
+        cancelled = cancelled or [None] * n
+        out: list[FrameRun | BaseException | None] = [None] * n
+        clocks = [_Stopwatch() for _ in frames]
+        inputs: list[PromptInputs | None] = [None] * n
+        for i, frame in enumerate(frames):
+            try:
+                inputs[i] = self._inputs(frame)
+                clocks[i].lap("preprocess")
+                raise_if_cancelled(cancelled[i])
+            except Exception as exc:  # ValueError (bad input) or Cancelled: this frame only
+                out[i] = exc
+        live = [i for i in range(n) if out[i] is None]
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i in live:
+            groups.setdefault(tuple(inputs[i].pixels.shape), []).append(i)
+        image_tokens: dict[int, torch.Tensor] = {}
+        for members in groups.values():
+            start = time.perf_counter()
+            pixels = torch.cat([inputs[i].pixels for i in members])
+            feats = self.model.image_features(pixels)  # (frames · n_tiles · 256, d)
+            share = (time.perf_counter() - start) * 1e3 / len(members)
+            for i, part in zip(members, feats.chunk(len(members))):
+                image_tokens[i] = part
+                clocks[i].ms["vision"] += share
+        for i in live:
+            clock = clocks[i]
+            clock.last = time.perf_counter()
+            try:
+                raise_if_cancelled(cancelled[i])
+                embeds = prompt_embeddings(self.model, inputs[i].ids, image_tokens[i], inputs[i].target_points)
+                prefill = self._prefill(embeds)
+                hidden = prefill.hidden.float().cpu().numpy().copy()  # (d,)
+                clock.lap("prefill")
+                frame = frames[i]
+                prob = float(self.gate.probability(hidden, GateContext(speed=frame.speed, ego=frame.ego)))
+                language = self.decide(frame.mode, prob)
+                clock.lap("gate")
+                if on_gate[i] is not None:
+                    on_gate[i](prob, language)
+                raise_if_cancelled(cancelled[i])
+                out[i] = FrameRun(frame, clock, inputs[i], prefill, hidden, prob, language)
+            except Exception as exc:
+                out[i] = exc
+        return out  # type: ignore[return-value]
 
-        prefill = self._prefill(embeds)
-        hidden = prefill.hidden.float().cpu().numpy().copy()  # (d,)
-        clock.lap("prefill")
-
-        prob = float(self.gate.probability(hidden, GateContext(speed=frame.speed, ego=frame.ego)))
-        language = self.decide(frame.mode, prob)
-        clock.lap("gate")
-        if on_gate is not None:
-            on_gate(prob, language)
-        raise_if_cancelled(cancelled)
-
-        gen: Generation | None = None
-        if language:
-            gen = self._generate(prefill, on_token=on_token, cancelled=cancelled)
-            query_hidden = gen.query_hidden
-            clock.lap("decode_language")
-        else:
-            query_hidden = self._direct_queries(prefill, inputs)
+    @torch.inference_mode()
+    def finish(self, run: FrameRun) -> Decision:
+        """The action (after the text, or straight from the prefill) and the frame's Decision."""
+        gen = run.generation
+        query_hidden = gen.query_hidden if gen is not None else self._direct_queries(run.prefill, run.inputs)
         route, speed_wps = self.model.action_from_queries(query_hidden)
+        clock = run.clock
         clock.lap("decode_action")
-
         timings = clock.timings()
         token_times = gen.token_times if gen is not None else []
         return Decision(
             route=route.float().cpu().numpy(),
             speed_wps=speed_wps.float().cpu().numpy(),
             text=gen.text if gen is not None else None,
-            gate_prob=prob,
-            branch=branch_name(language),
-            mode=frame.mode,
-            hidden=hidden,
+            gate_prob=run.prob,
+            branch=branch_name(run.language),
+            mode=run.frame.mode,
+            hidden=run.hidden,
             timings=timings,
             generated_tokens=len(gen.token_ids) if gen is not None else 0,
             ttft_ms=(token_times[0] - clock.start) * 1e3 if token_times else None,
             inter_token_ms=tuple(float(b - a) * 1e3 for a, b in zip(token_times, token_times[1:])),
         )
+
+    def decode_batch(self) -> DecodeBatch:
+        """An empty batch for the language frames this policy's `begin` hands over (the worker's scheduler)."""
+        return DecodeBatch(self.model, max_new_tokens=self.max_new_tokens)
+
+    @property
+    def batches_decode(self) -> bool:
+        """Whether the text of several frames can be generated together (`bluevla.models.batching`): the fused
+        strategy's KV cache is what the batched decode extends; the reference has none."""
+        return self.strategy == "fused"
 
     # ---- the steps; the reference strategy overrides the last three
 
@@ -151,7 +222,7 @@ class Policy:
             target_points=torch.from_numpy(frame.target_points).to(device),
         )
 
-    def _embed(self, inputs: PromptInputs) -> torch.Tensor:
+    def _embed(self, inputs: PromptInputs) -> torch.Tensor:  # the reference's second vision pass
         image_tokens = self.model.image_features(inputs.pixels)  # (n_tiles · 256, d)
         return prompt_embeddings(self.model, inputs.ids, image_tokens, inputs.target_points)
 

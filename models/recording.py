@@ -51,7 +51,23 @@ class RecordingPolicy:
         self.policy.warmup()  # warm-up frames are not traffic: nothing recorded
 
     def infer(self, frame: Frame, **callbacks: Any) -> Decision:
-        decision = self.policy.infer(frame, **callbacks)
+        return self._record(frame, self.policy.infer(frame, **callbacks))
+
+    # the batched entry points of the worker's scheduler, recorded at `finish`
+    @property
+    def batches_decode(self) -> bool:
+        return bool(getattr(self.policy, "batches_decode", False))
+
+    def begin(self, frames: list[Frame], **callbacks: Any) -> list:
+        return self.policy.begin(frames, **callbacks)
+
+    def decode_batch(self):
+        return self.policy.decode_batch()
+
+    def finish(self, run) -> Decision:
+        return self._record(run.frame, self.policy.finish(run))
+
+    def _record(self, frame: Frame, decision: Decision) -> Decision:
         if self.record_all or frame.tags.record:
             try:
                 self.recorder.write(decision.hidden, recording_row(frame, decision))

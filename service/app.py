@@ -103,7 +103,7 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        worker = InferenceWorker(metrics, settings.queue_size)
+        worker = InferenceWorker(metrics, settings.queue_size, max_batch=settings.max_batch)
         state.worker = worker
         given = policy
         load = (lambda: with_recording(given, settings, metrics)) if given is not None else _policy_loader(

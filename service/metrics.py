@@ -32,6 +32,7 @@ STAGE_BUCKETS = (0.0001, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.02, 0.05, 0.1, 0.
 TOKEN_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0, 5.0)
 TTFT_BUCKETS = (0.01, 0.02, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
 PROBABILITY_BUCKETS = tuple(round(0.05 * i, 2) for i in range(1, 21))  # 0.05 … 1.0
+BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
 BRANCHES = ("language", "direct")  # the values of protocol.Branch
 
 
@@ -62,13 +63,22 @@ class ServiceMetrics:
         self.inter_token = Histogram(
             "bluevla_inter_token_latency_seconds", "Gap between consecutive generated tokens.",
             buckets=TOKEN_BUCKETS, registry=r)
-        self.running = Gauge("bluevla_requests_running", "Frames being computed by the worker.", registry=r)
+        self.running = Gauge("bluevla_requests_running", "Frames in flight in the worker (admitted, not answered).",
+                             registry=r)
         self.waiting = Gauge("bluevla_requests_waiting", "Frames queued for the worker.", registry=r)
         self.rejected = Counter(
             "bluevla_requests_rejected", "Requests refused before inference, by reason.", ["reason"], registry=r)
         self.errors = Counter("bluevla_errors", "Requests that failed, by kind.", ["kind"], registry=r)
         self.client_disconnects = Counter(
             "bluevla_client_disconnects", "Clients that went away while their frame waited or ran.", registry=r)
+        self.batch_size = Histogram(
+            "bluevla_batch_size", "Frames per scheduler pass: admitted together (prefill) or decoded together "
+            "in one step (decode).", ["phase"], buckets=BATCH_BUCKETS, registry=r)
+        self.scheduler_iterations = Counter(
+            "bluevla_scheduler_iterations", "Scheduler iterations that admitted or decoded frames.", registry=r)
+        self.queue_time = Histogram(
+            "bluevla_queue_duration_seconds", "Time a frame waited before the worker took it, by the branch it "
+            "then took.", ["branch"], buckets=REQUEST_BUCKETS, registry=r)
         self.model_info = Gauge(
             "bluevla_model_info", "The served model; value 1.", ["preset", "gate_sha256", "threshold"], registry=r)
         # process_resident_memory_bytes, process_cpu_seconds_total, … (Prometheus' standard names, Linux /proc):
@@ -77,6 +87,9 @@ class ServiceMetrics:
         for branch in BRANCHES:  # export zeros from the start so rates and ratios exist before traffic
             self.frames.labels(branch=branch)
             self.request_duration.labels(branch=branch)
+            self.queue_time.labels(branch=branch)
+        for phase in ("prefill", "decode"):
+            self.batch_size.labels(phase=phase)
         for stage in STAGES:
             self.stage_duration.labels(stage=stage)
 

@@ -60,7 +60,7 @@ async def info(request: Request) -> JSONResponse:
     body = {
         **state.metadata().model_dump(),
         "policy": state.worker.info.to_dict(),
-        "service": {"queue_size": s.queue_size, "max_body_bytes": s.max_body_bytes,
+        "service": {"queue_size": s.queue_size, "max_batch": s.max_batch, "max_body_bytes": s.max_body_bytes,
                     "max_image_pixels": s.max_image_pixels,
                     "fps_window_s": s.fps_window_s, "ratio_window_frames": s.ratio_window_frames,
                     # whether, never where: a local path tells a client about the host

@@ -25,6 +25,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--host", help="bind address [127.0.0.1]")
     p.add_argument("--port", type=int, help="port, 0 picks a free one [8000]")
     p.add_argument("--queue-size", dest="queue_size", type=int, help="frames that may wait; more get 429 [8]")
+    p.add_argument("--max-batch", dest="max_batch", type=int,
+                   help="frames in flight, language frames decoded together; 1: one frame at a time [8]")
     p.add_argument("--max-body-bytes", dest="max_body_bytes", type=int,
                    help="request body limit (413) and WebSocket message limit (close 1009) [8388608]")
     p.add_argument("--max-image-pixels", dest="max_image_pixels", type=int,

@@ -27,6 +27,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"  # loopback unless told otherwise
     port: int = Field(8000, ge=0, le=65535)  # 0: pick a free port
     queue_size: int = Field(8, ge=1)  # frames that may wait for the worker; more get 429 at once
+    # frames in flight in the worker's iteration-level scheduler (language frames decoded together); 1: one
+    # frame from start to finish at a time
+    max_batch: int = Field(8, ge=1)
     max_body_bytes: int = Field(8 * 1024 * 1024, ge=1024)  # request body (413) / WebSocket message (1009) limit
     # width × height of an image, from an encoded image's header before any decoding (a 191 KiB PNG can hold
     # 8192² pixels, 200 MB decoded) or from an array's shape; more → 413 naming image

@@ -1,9 +1,16 @@
-"""The one inference worker: a thread that owns the policy and takes frames from a bounded queue.
+"""The one inference worker: a thread that owns the policy and schedules every frame, from a bounded queue.
 
-Frames are scheduled in this one place (where cross-session batching would go), the event loop never runs
-model code, and a full queue is refused at once (`QueueFull` → 429) instead of letting latency grow. Each job
-carries a cancel flag that the route sets when its client goes away; the policy polls it between stages and
-tokens (`cancelled=`), and a job cancelled while still queued is skipped without touching the model.
+Frames are scheduled in this one place, the event loop never runs model code, and a full queue is refused at
+once (`QueueFull` → 429) instead of letting latency grow. The schedule is iteration-level (`--max-batch N`):
+each iteration (a) admits the frames that arrived, up to N in flight, through preprocess → vision → prefill →
+gate together (`Policy.begin`), and a direct frame leaves right there; (b) runs ONE decode step for every
+language frame in flight as one batched forward (`bluevla.models.batching.DecodeBatch`); a language frame leaves
+after EOS or its token budget and its action pass. New frames get in between decode steps, so no frame waits
+for another frame's whole text. `--max-batch 1` (or a policy that cannot batch its decode, the reference
+strategy) runs one frame from start to finish at a time, as before.
+
+Each job carries a cancel flag that the route sets when its client goes away; it is polled between stages and
+before every decode step, and a job cancelled while still queued is skipped without touching the model.
 """
 
 from __future__ import annotations
@@ -15,7 +22,7 @@ import time
 from collections.abc import Callable
 
 from bluevla.clients.protocol import ProtocolError, clean_message
-from bluevla.models.types import Cancelled, Decision, ModelInfo, Policy
+from bluevla.models.types import Cancelled, Decision, ModelInfo, Policy, branch_name
 from bluevla.service.backlog import ServiceTimes
 from bluevla.service.jobs import DeadlineExceeded, Job, NotReady, QueueFull, ShuttingDown
 from bluevla.service.metrics import ServiceMetrics
@@ -39,8 +46,11 @@ def input_error(exc: ValueError) -> ProtocolError:
 class InferenceWorker:
     """Owns the policy on one thread. `start(load)` loads and warms up there; `ready` is set after warm-up."""
 
-    def __init__(self, metrics: ServiceMetrics, queue_size: int):
+    def __init__(self, metrics: ServiceMetrics, queue_size: int, *, max_batch: int = 8):
+        if max_batch < 1:
+            raise ValueError(f"max_batch: must be at least 1, got {max_batch}")
         self.metrics = metrics
+        self.max_batch = max_batch
         self._queue: queue.Queue[Job | None] = queue.Queue(maxsize=queue_size)
         self._thread: threading.Thread | None = None
         self.policy: Policy | None = None
@@ -48,7 +58,7 @@ class InferenceWorker:
         self.ready = threading.Event()
         self.failure: BaseException | None = None  # why loading or warm-up failed
         self.admitting = True  # False once a drain began: submit refuses with ShuttingDown
-        self._running: Job | None = None  # the job the worker thread holds now
+        self._running: list[Job] = []  # the jobs the worker thread holds now (admitted, not yet answered)
         # frames submitted and not yet answered; a counter under a lock, because "queue empty and nothing
         # running" read from another thread has a gap between the worker's get() and its taking the job
         self._outstanding = 0
@@ -100,10 +110,10 @@ class InferenceWorker:
             job.future.add_done_callback(lambda _: timer.cancel())
 
     def _backlog_locked(self) -> float:
-        running = self._running
-        left = 0.0
-        if running is not None and running.started is not None:
-            left = max(0.0, running.estimate_s - (time.monotonic() - running.started))
+        now = time.monotonic()
+        # frames in flight progress together: the longest rest bounds when they are all done
+        left = max((max(0.0, j.estimate_s - (now - j.started)) for j in self._running if j.started is not None),
+                   default=0.0)
         return self._queued_s + left
 
     def backlog_s(self) -> float:
@@ -132,11 +142,11 @@ class InferenceWorker:
         """The drain timed out: answer every queued frame with ShuttingDown and stop the running one (its client
         gets ShuttingDown too, once the policy notices the cancel flag). Returns how many frames were failed."""
         failed = self._fail_queued()
-        running = self._running
-        if running is not None:
-            running.cancel(ShuttingDown("the server shut down while this frame ran"))
-            failed += 1
-        return failed
+        with self._lock:
+            running = list(self._running)
+        for job in running:
+            job.cancel(ShuttingDown("the server shut down while this frame ran"))
+        return failed + len(running)
 
     def _fail_queued(self) -> int:
         failed = 0
@@ -167,11 +177,41 @@ class InferenceWorker:
         if close is not None:
             close()
 
+    # ---- the worker thread: the scheduler
+
     def _serve(self) -> None:
+        policy = self.policy
+        assert policy is not None
+        batch = policy.decode_batch() if self.max_batch > 1 and getattr(policy, "batches_decode", False) else None
+        stopping = False
         while True:
-            job = self._queue.get()
-            if job is None:
+            in_flight = len(batch) if batch is not None else 0
+            room = self.max_batch - in_flight if batch is not None else 1
+            jobs, stopping = self._take(room, block=in_flight == 0, stopping=stopping)
+            if jobs or in_flight:
+                self.metrics.scheduler_iterations.inc()
+            if batch is None:
+                for job in jobs:
+                    self._run_whole(job)
+            elif jobs:
+                self._admit(jobs, batch)
+            if batch is not None and len(batch):
+                self._decode_step(batch)
+            elif stopping:
                 return
+
+    def _take(self, room: int, *, block: bool, stopping: bool) -> tuple[list[Job], bool]:
+        """Up to `room` queued frames that may start (blocking for the first when nothing is in flight). Frames
+        past their deadline, or whose client left while they waited, are answered here and never start. The
+        stop sentinel ends taking: returns (jobs, True)."""
+        jobs: list[Job] = []
+        while len(jobs) < room and not stopping:
+            try:
+                job = self._queue.get(block=block and not jobs)
+            except queue.Empty:
+                break
+            if job is None:
+                return jobs, True
             self.metrics.waiting.dec()
             self._dequeued(job)
             if job.deadline is not None and time.monotonic() > job.deadline:
@@ -186,31 +226,108 @@ class InferenceWorker:
                 continue
             job.started = time.monotonic()
             with self._lock:
-                self._running = job
+                self._running.append(job)
             self.metrics.running.inc()
-            decision, error = None, None
-            try:
-                decision = self._infer(job)
-            except Cancelled as exc:
-                error = job.cancel_error or exc
-            except ValueError as exc:
-                error = input_error(exc)
-            except Exception as exc:  # one bad frame must not kill the worker
-                log.exception("inference failed for request %s", job.request_id)
-                error = exc
-            if decision is not None:
-                self.times.observe(job.frame.mode, decision.language, time.monotonic() - job.started)
-            # not running any more before anyone hears the answer: a scrape right after a reply reads 0
-            self.metrics.running.dec()
-            self._running = None
-            job._resolve(decision, error=error) if error is None else job._resolve(error=error)
-            self._answered()
+            jobs.append(job)
+        return jobs, stopping
 
-    def _infer(self, job: Job) -> Decision:
+    def _run_whole(self, job: Job) -> None:
+        """One frame from start to finish (`--max-batch 1`, or a policy that cannot batch)."""
         assert self.policy is not None
-        return self.policy.infer(
-            job.frame,
-            on_gate=lambda p, language: job._emit("gate", float(p), bool(language)),
-            on_token=(lambda piece: job._emit("token", piece)) if job.events is not None else None,
-            cancelled=lambda: job.cancelled,
-        )
+        try:
+            decision = self.policy.infer(
+                job.frame,
+                on_gate=self._on_gate(job),
+                on_token=self._on_token(job),
+                cancelled=lambda: job.cancelled,
+            )
+        except Exception as exc:
+            self._done(job, error=exc)
+            return
+        self._done(job, decision)
+
+    def _admit(self, jobs: list[Job], batch) -> None:
+        """New frames through the stages up to the gate, together; direct frames are answered at once,
+        language frames join the decode batch."""
+        assert self.policy is not None
+        self.metrics.batch_size.labels(phase="prefill").observe(len(jobs))
+        try:
+            runs = self.policy.begin(
+                [j.frame for j in jobs],
+                on_gate=[self._on_gate(j) for j in jobs],
+                cancelled=[(lambda j=j: j.cancelled) for j in jobs],
+            )
+        except Exception as exc:  # a failure of the shared vision pass fails every frame in it
+            for job in jobs:
+                self._done(job, error=exc)
+            return
+        for job, run in zip(jobs, runs):
+            if isinstance(run, BaseException):
+                self._done(job, error=run)
+                continue
+            self.metrics.queue_time.labels(branch=branch_name(run.language)).observe(job.started - job.received)
+            if run.language:
+                try:
+                    row = batch.add(run, on_token=self._on_token(job), tag=job)
+                except Exception as exc:
+                    self._done(job, error=exc)
+                    continue
+                if not row.done:
+                    continue  # decoding: answered when it leaves the batch
+            self._finish(job, run)
+
+    def _decode_step(self, batch) -> None:
+        """One token for every language frame in flight; the ones that finished get their answer."""
+        stopped = [r for r in batch.rows if r.tag.cancelled]
+        if stopped:
+            batch.remove(stopped)
+            for row in stopped:
+                self._done(row.tag, error=Cancelled())
+        if not len(batch):
+            return
+        self.metrics.batch_size.labels(phase="decode").observe(len(batch))
+        try:
+            finished = batch.step()
+        except Exception as exc:  # a failed batched step fails every frame in it; the worker goes on
+            rows = list(batch.rows)
+            batch.remove(rows)
+            for row in rows:
+                self._done(row.tag, error=exc)
+            return
+        for row in finished:
+            self._finish(row.tag, row.run)
+
+    def _finish(self, job: Job, run) -> None:
+        assert self.policy is not None
+        try:
+            decision = self.policy.finish(run)
+        except Exception as exc:
+            self._done(job, error=exc)
+            return
+        self._done(job, decision)
+
+    def _done(self, job: Job, decision: Decision | None = None, *, error: BaseException | None = None) -> None:
+        """Answer one admitted frame: its Decision, or its error mapped for the client."""
+        if error is not None:
+            if isinstance(error, Cancelled):
+                error = job.cancel_error or error
+            elif isinstance(error, ValueError):
+                error = input_error(error)
+            else:  # one bad frame must not kill the worker
+                log.error("inference failed for request %s", job.request_id, exc_info=error)
+        if decision is not None and job.started is not None:
+            self.times.observe(job.frame.mode, decision.language, time.monotonic() - job.started)
+        # not running any more before anyone hears the answer: a scrape right after a reply reads 0
+        self.metrics.running.dec()
+        with self._lock:
+            self._running = [j for j in self._running if j is not job]
+        job._resolve(decision, error=error) if error is None else job._resolve(error=error)
+        self._answered()
+
+    @staticmethod
+    def _on_gate(job: Job):
+        return lambda p, language: job._emit("gate", float(p), bool(language))
+
+    @staticmethod
+    def _on_token(job: Job):
+        return (lambda piece: job._emit("token", piece)) if job.events is not None else None

@@ -60,7 +60,7 @@ def test_a_queued_frame_past_its_deadline_is_answered_then_and_never_runs(tiny_p
 def test_admission_refuses_at_once_when_the_measured_backlog_ends_after_the_deadline(tiny_policy, frame):
     held = HeldPolicy(tiny_policy)
     held.infer_may_run.clear()
-    worker = InferenceWorker(ServiceMetrics(), queue_size=4)
+    worker = InferenceWorker(ServiceMetrics(), queue_size=4, max_batch=1)  # one running, the other queued
     worker.start(lambda: held)
     assert worker.ready.wait(120)
     worker.times.observe("direct", False, 2.0)  # as if direct frames had taken 2 s each

@@ -66,7 +66,7 @@ def test_readyz_waits_for_warmup_and_a_full_queue_answers_429_at_once(tiny_polic
 def test_cancelled_jobs_stop_queued_or_mid_generation(tiny_policy, frame):
     held = HeldPolicy(tiny_policy)
     held.infer_may_run.clear()
-    worker = InferenceWorker(ServiceMetrics(), queue_size=2)
+    worker = InferenceWorker(ServiceMetrics(), queue_size=2, max_batch=1)  # one at a time: the second waits queued
     worker.start(lambda: held)
     assert worker.ready.wait(120)
 

@@ -103,6 +103,11 @@ class HeldPolicy:
         assert self.infer_may_run.wait(60), "test never released inference"
         return self._policy.infer(*args, **kwargs)
 
+    def begin(self, frames: list, **kwargs: Any) -> Any:  # the batched scheduler's way in: held the same
+        self.infer_calls += len(frames)
+        assert self.infer_may_run.wait(60), "test never released inference"
+        return self._policy.begin(frames, **kwargs)
+
     def __getattr__(self, name: str) -> Any:
         return getattr(self._policy, name)
 
