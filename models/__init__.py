@@ -10,6 +10,7 @@ if TYPE_CHECKING:
 
 __version__ = "0.1.0"
 STRATEGIES = ("fused", "reference")
+DTYPES = ("auto", "float32", "bfloat16", "float16")
 
 
 def load_policy(
@@ -22,6 +23,7 @@ def load_policy(
     max_new_tokens: int | None = None,
     calibration_frames: int | None = None,
     device: str = "auto",
+    dtype: str = "auto",
     strategy: str = "fused",
     **gate_params,
 ) -> Policy:
@@ -30,6 +32,8 @@ def load_policy(
     With `gate_kind="mlp"` and no `gate`, the embedded default gate is built: untrained, its threshold
     calibrated so about 20% of synthetic road frames take language (unless `threshold` is given).
     `device`: "auto" (CUDA when available, else CPU), "cpu", "cuda", "cuda:1", ….
+    `dtype`: "auto" (bfloat16 on CUDA, float32 on CPU, where bf16 is emulated on most chips), "float32",
+    "bfloat16", "float16": the backbone's weights and activations (the gate and the heads' outputs stay float32).
     `strategy`: "fused" (bluevla's) or "reference" (SimLingo/BLUE's code path, for benchmarks).
     """
     import torch
@@ -50,7 +54,11 @@ def load_policy(
         raise ValueError(f"device: {exc}") from None
     if torch_device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device: {device!r} asked for, but torch sees no CUDA device")
-    model = load_backbone(backbone, seed=seed).to(torch_device)
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype: must be one of {list(DTYPES)}, got {dtype!r}")
+    if dtype == "auto":
+        dtype = "bfloat16" if torch_device.type == "cuda" else "float32"
+    model = load_backbone(backbone, seed=seed).to(torch_device, dtype=getattr(torch, dtype))
     if gate_kind == "mlp":
         if gate is not None:
             gate_obj = load_onnx_gate(gate, threshold=threshold)

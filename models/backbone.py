@@ -93,6 +93,10 @@ class SimLingoBackbone(nn.Module):
     def device(self) -> torch.device:
         return self.action_queries.device
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.action_queries.dtype
+
     def embed_token(self, token_id: int) -> torch.Tensor:
         """(1, d) embedding of one generated token."""
         return self.embed_tokens(torch.tensor([token_id], device=self.device))

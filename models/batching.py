@@ -66,6 +66,9 @@ class DecodeBatch:
         self.rows: list[Row] = []
         self._cache: DynamicCache | None = None  # per layer (B, kv_heads, L, head_dim), rows left-padded to L
         self._mask: torch.Tensor | None = None  # (B, L) long: 1 where a position is the row's own
+        # on the device, so that a step copies nothing to it: each row's next input token and its position
+        self._tokens: torch.Tensor | None = None  # (B,)
+        self._positions: torch.Tensor | None = None  # (B, 1)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -88,9 +91,13 @@ class DecodeBatch:
             return row
         keys = [la.keys for la in cache.layers]
         values = [la.values for la in cache.layers]
-        own = torch.ones((1, row.length), dtype=torch.long, device=keys[0].device)
+        device = keys[0].device
+        own = torch.ones((1, row.length), dtype=torch.long, device=device)
+        token = torch.tensor([row.token], device=device)
+        position = torch.tensor([[row.length]], device=device)
         if not self.rows:
             self._cache, self._mask = _cache_of(self.config, keys, values), own
+            self._tokens, self._positions = token, position
         else:
             width = max(self._mask.shape[1], row.length)
             old_k, old_v = self._tensors()
@@ -100,6 +107,7 @@ class DecodeBatch:
                 [torch.cat([_pad_left(a, width), _pad_left(b, width)]) for a, b in zip(old_v, values)],
             )
             self._mask = torch.cat([_pad_left(self._mask, width), _pad_left(own, width)])
+            self._tokens, self._positions = torch.cat([self._tokens, token]), torch.cat([self._positions, position])
         self.rows.append(row)
         return row
 
@@ -120,13 +128,13 @@ class DecodeBatch:
         and each carries its Generation (text, token times, the action queries' outputs) on `row.run`."""
         if not self.rows:
             return []
-        model, device = self.model, self._mask.device
-        tokens = torch.tensor([r.token for r in self.rows], device=device)
-        positions = torch.tensor([[r.length] for r in self.rows], device=device)
-        self._mask = torch.cat([self._mask, torch.ones((len(self.rows), 1), dtype=torch.long, device=device)], 1)
-        out = model.language_model(inputs_embeds=model.embed_tokens(tokens)[:, None], attention_mask=self._mask,
-                                   position_ids=positions, cache=self._cache, use_cache=True)
-        for row, token in zip(self.rows, _greedy_rows(model, out.last_hidden_state[:, -1])):
+        model = self.model
+        self._mask = torch.cat([self._mask, self._mask.new_ones((len(self.rows), 1))], 1)
+        out = model.language_model(inputs_embeds=model.embed_tokens(self._tokens)[:, None], attention_mask=self._mask,
+                                   position_ids=self._positions, cache=self._cache, use_cache=True)
+        self._tokens = torch.argmax(model.logits(out.last_hidden_state[:, -1]), dim=-1)
+        self._positions = self._positions + 1
+        for row, token in zip(self.rows, self._tokens.tolist()):  # the one read-back (host sync) of a step
             row.length += 1
             self._push(row, token)
         return self._leave([i for i, r in enumerate(self.rows) if r.done], finish=True)
@@ -149,13 +157,14 @@ class DecodeBatch:
         keep = [i for i in range(len(self.rows)) if i not in indices]
         self.rows = [self.rows[i] for i in keep]
         if not keep:
-            self._cache, self._mask = None, None
+            self._cache = self._mask = self._tokens = self._positions = None
             return gone
         index = torch.tensor(keep, device=self._mask.device)
         trim = width - max(r.length for r in self.rows)  # padding that every remaining row has
         self._cache = _cache_of(self.config, [k.index_select(0, index)[:, :, trim:] for k in keys],
                                 [v.index_select(0, index)[:, :, trim:] for v in values])
         self._mask = self._mask.index_select(0, index)[:, trim:]
+        self._tokens, self._positions = self._tokens.index_select(0, index), self._positions.index_select(0, index)
         return gone
 
 

@@ -215,11 +215,11 @@ class Policy:
         cfg = self.cfg
         tiles = preprocess(frame.image, tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
                            crop_bottom_fraction=cfg.crop_bottom_fraction)
-        device = self.model.device
+        device, dtype = self.model.device, self.model.dtype
         return PromptInputs(
-            pixels=torch.from_numpy(tiles.pixels).to(device),
+            pixels=torch.from_numpy(tiles.pixels).to(device, dtype),
             ids=self.prompts.ids(frame.speed, len(tiles.pixels) * cfg.tokens_per_tile).to(device),
-            target_points=torch.from_numpy(frame.target_points).to(device),
+            target_points=torch.from_numpy(frame.target_points).to(device, dtype),
         )
 
     def _embed(self, inputs: PromptInputs) -> torch.Tensor:  # the reference's second vision pass
@@ -252,6 +252,7 @@ class Policy:
             backbone=cfg.name,
             seed=cfg.seed,
             device=str(self.model.device),
+            dtype=str(self.model.dtype).removeprefix("torch."),
             strategy=self.strategy,
             hidden_size=self.hidden_size,
             parameters=sum(p.numel() for p in self.model.parameters()),

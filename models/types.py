@@ -145,6 +145,7 @@ class ModelInfo:
     max_new_tokens: int
     gate: GateInfo
     version: str
+    dtype: str = "float32"  # the backbone's weights and activations
 
     @property
     def threshold(self) -> float:

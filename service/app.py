@@ -72,7 +72,8 @@ def _policy_loader(settings: Settings, metrics: ServiceMetrics) -> Callable[[], 
         from bluevla.models import load_policy  # heavy (torch): only in the worker thread
 
         policy: Policy = load_policy(backbone=settings.backbone, gate=settings.gate, threshold=settings.threshold,
-                                     gate_kind=settings.gate_kind, seed=settings.seed, device=settings.device)
+                                     gate_kind=settings.gate_kind, seed=settings.seed, device=settings.device,
+                                     dtype=settings.dtype)
         return with_recording(policy, settings, metrics)
 
     return load

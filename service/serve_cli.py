@@ -22,6 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gate-kind", dest="gate_kind", choices=GATE_KINDS, help="gate kind [mlp]")
     p.add_argument("--seed", type=int, help="seed for presets built from a config and random gates [0]")
     p.add_argument("--device", help="torch device for the backbone: auto | cpu | cuda | cuda:N [auto]")
+    p.add_argument("--dtype", choices=("auto", "float32", "bfloat16", "float16"),
+                   help="the backbone's dtype: auto is bfloat16 on CUDA, float32 on CPU [auto]")
     p.add_argument("--host", help="bind address [127.0.0.1]")
     p.add_argument("--port", type=int, help="port, 0 picks a free one [8000]")
     p.add_argument("--queue-size", dest="queue_size", type=int, help="frames that may wait; more get 429 [8]")

@@ -22,6 +22,7 @@ class Settings(BaseSettings):
     gate_kind: str = "mlp"  # mlp | random | speed | acceleration | steering | always | never
     seed: int = 0  # seed for presets built from a config (tiny) and for the random gate
     device: str = "auto"  # torch device for the backbone: auto (CUDA when present) | cpu | cuda | cuda:N
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"  # auto: bfloat16 on CUDA, float32 on CPU
 
     # the HTTP server
     host: str = "127.0.0.1"  # loopback unless told otherwise

@@ -30,6 +30,11 @@ from bluevla.service.metrics import ServiceMetrics
 __all__ = ["DeadlineExceeded", "InferenceWorker", "Job", "NotReady", "QueueFull", "ShuttingDown", "input_error"]
 
 log = logging.getLogger("bluevla.worker")
+# While language frames are decoding, every second spent admitting new frames (vision + prefill) is paid back with
+# this many seconds of decode steps before the next admission. A direct frame then waits at most about a third of an
+# admission longer than it would alone, and a steady stream of direct frames cannot starve a language frame: it
+# keeps about a quarter of the worker.
+DECODE_SHARE = 0.3
 _INPUT_FIELDS = ("image", "speed", "target_points", "mode", "ego")
 
 
@@ -184,9 +189,15 @@ class InferenceWorker:
         assert policy is not None
         batch = policy.decode_batch() if self.max_batch > 1 and getattr(policy, "batches_decode", False) else None
         stopping = False
+        owed_s = 0.0  # decode time the language frames are owed for admissions they waited through
         while True:
             in_flight = len(batch) if batch is not None else 0
-            room = self.max_batch - in_flight if batch is not None else 1
+            if batch is None:
+                room = 1
+            elif in_flight and owed_s > 0:
+                room = 0  # decode first: admissions may not starve the frames already talking
+            else:
+                room = self.max_batch - in_flight
             jobs, stopping = self._take(room, block=in_flight == 0, stopping=stopping)
             if jobs or in_flight:
                 self.metrics.scheduler_iterations.inc()
@@ -194,11 +205,18 @@ class InferenceWorker:
                 for job in jobs:
                     self._run_whole(job)
             elif jobs:
+                start = time.perf_counter()
                 self._admit(jobs, batch)
+                if in_flight:
+                    owed_s += DECODE_SHARE * (time.perf_counter() - start)
             if batch is not None and len(batch):
+                start = time.perf_counter()
                 self._decode_step(batch)
+                owed_s = max(0.0, owed_s - (time.perf_counter() - start))
             elif stopping:
                 return
+            else:
+                owed_s = 0.0
 
     def _take(self, room: int, *, block: bool, stopping: bool) -> tuple[list[Job], bool]:
         """Up to `room` queued frames that may start (blocking for the first when nothing is in flight). Frames

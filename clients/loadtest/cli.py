@@ -11,7 +11,9 @@ throughput, language-activation ratio and errors; then speedup = mean latency(la
 next to the ideal speedup 1 / (rho + (1 - rho) * T_direct / T_language) from the per-mode means at the gate
 pass's activation ratio rho. Closed loop: --sessions N [--fps F]. Open loop: --rate R [--max-concurrency C].
 Bounded by --frames N or --duration S per pass (default --frames 30). The passes are interleaved in --rounds
-rounds (gate, language, direct, gate, ...) so that a change in background load hits all three alike."""
+rounds (gate, language, direct, gate, ...) so that a change in background load hits all three alike.
+Mixed workload: --mix language=1,direct=3 --duration S runs session classes (each forcing one mode) together
+and each class alone, interleaved, and reports per class latency percentiles and throughput, mixed vs alone."""
 
 
 def register(subparsers) -> None:
@@ -29,6 +31,10 @@ def register(subparsers) -> None:
     load = p.add_argument_group("workload")
     load.add_argument("--sessions", type=int, default=1, help="closed loop: concurrent sessions (default 1)")
     load.add_argument("--fps", type=float, help="closed loop: frames/s per session (default: as fast as replies come)")
+    load.add_argument("--modes", default="gate,language,direct",
+                      help="the passes, comma-separated, in the order each round sends them (default %(default)s)")
+    load.add_argument("--mix", help="mixed closed-loop classes, e.g. language=1,direct=3 (needs --duration): "
+                      "together and each alone, percentiles per class")
     load.add_argument("--rate", type=float, help="open loop: Poisson arrivals per second")
     load.add_argument("--max-concurrency", type=int, default=4, help="open loop: frames in flight at most (default 4)")
     bound = load.add_mutually_exclusive_group()
@@ -55,10 +61,16 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from bluevla.clients.loadtest.frames import as_png, load_frames
+    from bluevla.clients.loadtest.mix import format_mix_table, parse_mix, run_mix
     from bluevla.clients.loadtest.report import format_table, write_json, write_plot
     from bluevla.clients.loadtest.runner import LoadtestConfig, run_loadtest
     from bluevla.clients.policy_client import ServerUnavailable, wait_for_ready
 
+    mix = parse_mix(args.mix) if args.mix is not None else None
+    if mix is not None and args.duration is None:
+        raise ValueError("--mix needs --duration: the classes must stop together, which a frame count cannot do")
+    if mix is not None and args.plot:
+        raise ValueError("--plot draws the three passes; it is not available with --mix")
     if args.rate is not None and (args.sessions != 1 or args.fps is not None):
         raise ValueError("--rate (open loop) cannot be combined with --sessions/--fps (closed loop)")
     if args.distinct_frames < 1:
@@ -69,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         max_concurrency=args.max_concurrency, frames=frames_bound, duration_s=args.duration, warmup=args.warmup,
         rounds=args.rounds,
         timeout_s=args.timeout, ready_timeout_s=args.ready_timeout, seed=args.seed,
+        modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
     )
     config.check()
     if args.frames_dir and not Path(args.frames_dir).is_dir():  # before waiting on the server
@@ -100,12 +113,15 @@ def run(args: argparse.Namespace) -> int:
         bars[mode].update()
 
     try:
-        report = asyncio.run(run_loadtest(config, frames, on_frame))
+        if mix is not None:
+            report = asyncio.run(run_mix(config, frames, mix, on_frame))
+        else:
+            report = asyncio.run(run_loadtest(config, frames, on_frame))
     finally:
         for bar in bars.values():
             bar.close()
     report["frames_source"] = source
-    print(format_table(report))
+    print(format_mix_table(report) if mix is not None else format_table(report))
     if args.json:
         write_json(report, args.json)
     if args.plot:

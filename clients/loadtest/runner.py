@@ -69,6 +69,8 @@ class LoadtestConfig:
             raise ValueError(f"--rounds: must be >= 1, got {self.rounds}")
         if self.warmup < 0:
             raise ValueError(f"--warmup: must be >= 0, got {self.warmup}")
+        if not self.modes or len(set(self.modes)) != len(self.modes):
+            raise ValueError(f"--modes: give each of {'|'.join(MODES)} at most once, got {','.join(self.modes)!r}")
         for mode in self.modes:
             if mode not in MODES:
                 raise ValueError(f"mode: expected one of {'|'.join(MODES)}, got {mode!r}")

@@ -94,3 +94,20 @@ def test_a_frame_done_at_its_first_token_never_joins(tiny_policy, frames):
     assert row.done and not len(batch) and len(run.generation.token_ids) == 1
     ref = policy.infer(frames[0])
     np.testing.assert_allclose(policy.finish(run).route, ref.route, atol=1e-5)
+
+
+def test_a_bfloat16_backbone_serves_both_branches_close_to_float32(tiny_policy, frames):
+    """`--dtype bfloat16` (the GPU default): weights and activations in bf16, the gate and outputs float32."""
+    from bluevla.models import load_policy
+
+    bf16 = load_policy("tiny", dtype="bfloat16", max_new_tokens=4)
+    fp32 = Policy(tiny_policy.model, tiny_policy.gate, max_new_tokens=4)
+    assert bf16.info().dtype == "bfloat16" and fp32.info().dtype == "float32"
+    for mode in ("direct", "language"):
+        frame = Frame(frames[0].image, frames[0].speed, frames[0].target_points, mode=mode)
+        a, b = fp32.infer(frame), bf16.infer(frame)
+        assert b.route.dtype == np.float32 and b.hidden.dtype == np.float32
+        np.testing.assert_allclose(b.route, a.route, atol=0.05)  # bf16 keeps ~3 significant digits
+        np.testing.assert_allclose(b.hidden, a.hidden, atol=0.1)
+    with pytest.raises(ValueError, match="dtype"):
+        load_policy("tiny", dtype="int8")
