@@ -130,8 +130,12 @@ class DecodeBatch:
             return []
         model = self.model
         self._mask = torch.cat([self._mask, self._mask.new_ones((len(self.rows), 1))], 1)
-        out = model.language_model(inputs_embeds=model.embed_tokens(self._tokens)[:, None], attention_mask=self._mask,
-                                   position_ids=self._positions, cache=self._cache, use_cache=True)
+        if len(self.rows) == 1:  # no padding: the one-frame step exactly (HF then builds no mask)
+            masking = {}
+        else:
+            masking = {"attention_mask": self._mask, "position_ids": self._positions}
+        out = model.language_model(inputs_embeds=model.embed_tokens(self._tokens)[:, None], cache=self._cache,
+                                   use_cache=True, **masking)
         self._tokens = torch.argmax(model.logits(out.last_hidden_state[:, -1]), dim=-1)
         self._positions = self._positions + 1
         for row, token in zip(self.rows, self._tokens.tolist()):  # the one read-back (host sync) of a step
