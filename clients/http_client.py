@@ -25,10 +25,12 @@ from bluevla.clients.policy_client import (
     ReplyTimeout,
     ServerError,
     ServerUnavailable,
+    auth_headers,
     decode_reply,
     encode_request,
     frame_of,
     http_base,
+    info_from,
     wait_for_ready,
     wait_for_ready_async,
 )
@@ -69,18 +71,22 @@ class _NoReply(Exception):
 class HttpPolicy(PolicyClient):
     """Blocking HTTP policy client."""
 
-    def __init__(self, url: str, *, fmt: str = "msgpack", timeout_s: float = 30.0, ready_timeout_s: float = 60.0):
+    def __init__(self, url: str, *, fmt: str = "msgpack", timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
+                 api_key: str | None = None):
+        """`api_key`: for a server started with --api-key (default: $BLUEVLA_API_KEY, if set)."""
         if fmt not in FORMATS:
             raise ValueError(f"--format: expected msgpack or json, got {fmt!r}")
         self.base_url, self.fmt, self.timeout_s, self.ready_timeout_s = http_base(url), fmt, timeout_s, ready_timeout_s
+        self._headers = auth_headers(api_key)
         wait_for_ready(self.base_url, ready_timeout_s)
         self._client = self._open()
-        self.metadata = self._client.get(INFO_PATH).json()
+        self.metadata = info_from(self._client.get(INFO_PATH))
         self.reconnects = 0
         self.retries = 0  # frames sent again on a fresh connection after one failed before any reply
 
     def _open(self) -> httpx.Client:
-        return httpx.Client(base_url=self.base_url, timeout=_timeout(self.timeout_s), trust_env=False)
+        return httpx.Client(base_url=self.base_url, timeout=_timeout(self.timeout_s), trust_env=False,
+                            headers=self._headers)
 
     def _reopen(self) -> None:
         self._client.close()
@@ -130,23 +136,27 @@ class HttpPolicy(PolicyClient):
 class AsyncHttpPolicy:
     """asyncio HTTP policy client; open with `await AsyncHttpPolicy.open(url)`."""
 
-    def __init__(self, url: str, *, fmt: str = "msgpack", timeout_s: float = 30.0, ready_timeout_s: float = 60.0):
+    def __init__(self, url: str, *, fmt: str = "msgpack", timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
+                 api_key: str | None = None):
+        """`api_key`: for a server started with --api-key (default: $BLUEVLA_API_KEY, if set)."""
         if fmt not in FORMATS:
             raise ValueError(f"--format: expected msgpack or json, got {fmt!r}")
         self.base_url, self.fmt, self.timeout_s, self.ready_timeout_s = http_base(url), fmt, timeout_s, ready_timeout_s
+        self._headers = auth_headers(api_key)
         self._client = self._new_client()
         self.metadata: dict[str, Any] = {}
         self.reconnects = 0
         self.retries = 0  # frames sent again on a fresh connection after one failed before any reply
 
     def _new_client(self) -> httpx.AsyncClient:
-        return httpx.AsyncClient(base_url=self.base_url, timeout=_timeout(self.timeout_s), trust_env=False)
+        return httpx.AsyncClient(base_url=self.base_url, timeout=_timeout(self.timeout_s), trust_env=False,
+                                 headers=self._headers)
 
     @classmethod
     async def open(cls, url: str, **kwargs: Any) -> AsyncHttpPolicy:
         policy = cls(url, **kwargs)
         await wait_for_ready_async(policy.base_url, policy.ready_timeout_s)
-        policy.metadata = (await policy._client.get(INFO_PATH)).json()
+        policy.metadata = info_from(await policy._client.get(INFO_PATH))
         return policy
 
     async def _reopen(self) -> None:

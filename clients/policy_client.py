@@ -15,6 +15,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import json
+import os
 import time
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
@@ -33,6 +34,23 @@ from bluevla.clients.protocol import (
 WS_PATH = "/v1/ws"
 ACT_PATH = "/v1/act"
 INFO_PATH = "/v1/info"
+API_KEY_ENV = "BLUEVLA_API_KEY"
+
+
+def info_from(response: httpx.Response) -> dict[str, Any]:
+    """GET /v1/info's body; a refused key is a clear ServerError (kind unauthorized), not a metadata dict."""
+    if response.status_code in (401, 403):
+        raise ServerError("unauthorized", f"{response.request.url} answered {response.status_code}: the server needs "
+                          f"its API key (api_key=..., or ${API_KEY_ENV})", status=response.status_code)
+    response.raise_for_status()
+    return response.json()
+
+
+def auth_headers(api_key: str | None = None) -> dict[str, str]:
+    """The Authorization header for a server started with --api-key: the key given, else $BLUEVLA_API_KEY (an
+    environment variable, because a flag would show the key in the process list), else none."""
+    key = api_key if api_key is not None else os.environ.get(API_KEY_ENV, "")
+    return {"Authorization": f"Bearer {key.strip()}"} if key.strip() else {}
 READY_PATH = "/readyz"
 FORMATS = ("msgpack", "json")  # HTTP body encodings
 _OPTIONAL_KEYS = ("route_id", "frame", "seed", "ego", "record")

@@ -21,12 +21,14 @@ import websockets.sync.client
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from bluevla.clients.policy_client import (
+    API_KEY_ENV,
     ConnectionLost,
     PolicyClient,
     ReplyTimeout,
     ServerError,
     ServerUnavailable,
     StaleReply,
+    auth_headers,
     decode_reply,
     encode_request,
     frame_of,
@@ -59,6 +61,15 @@ def _decode_message(message: bytes | str, sent_frame: int | None) -> dict:
     return decode_reply(body, sent_frame)
 
 
+def _refused(uri: str, exc: BaseException) -> Exception:
+    """A handshake answered 401/403 is the API key (ServerError unauthorized); anything else: not reachable."""
+    status = getattr(getattr(exc, "response", None), "status_code", None)
+    if status in (401, 403):
+        return ServerError("unauthorized", f"{uri} answered {status}: the server needs its API key (api_key=..., "
+                           f"or ${API_KEY_ENV}), or this Origin is not allowed", status=status)
+    return ServerUnavailable(f"cannot open {uri}: {exc}")
+
+
 def _decode_metadata(message: bytes | str) -> dict:
     if isinstance(message, str):
         raise ServerError("server_error", f"expected a msgpack metadata dict on connect, got text: {message[:200]}")
@@ -72,10 +83,11 @@ class WebsocketPolicy(PolicyClient):
     """Blocking WebSocket policy client (one connection, one frame in flight)."""
 
     def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
-                 ready_url: str | None = None):
+                 ready_url: str | None = None, api_key: str | None = None):
         """`ready_url`: where /readyz lives when not on the WebSocket's host:port (default: the same)."""
         self.uri, self.base_url = ws_endpoint(url), http_base(ready_url or url)
         self.timeout_s, self.ready_timeout_s = timeout_s, ready_timeout_s
+        self._headers = auth_headers(api_key)  # for a server started with --api-key (default: $BLUEVLA_API_KEY)
         self._ws: websockets.sync.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
         self.reconnects = -1  # the first connect is not a reconnect
@@ -85,9 +97,10 @@ class WebsocketPolicy(PolicyClient):
     def _connect(self) -> None:
         wait_for_ready(self.base_url, self.ready_timeout_s)
         try:
-            ws = websockets.sync.client.connect(self.uri, open_timeout=self.timeout_s, **_SYNC_OPTIONS)
+            ws = websockets.sync.client.connect(self.uri, open_timeout=self.timeout_s,
+                                               additional_headers=self._headers, **_SYNC_OPTIONS)
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
-            raise ServerUnavailable(f"cannot open {self.uri}: {exc}") from exc
+            raise _refused(self.uri, exc) from exc
         try:
             self.metadata = _decode_metadata(ws.recv(timeout=self.timeout_s))
         except (TimeoutError, ConnectionClosed, ServerError) as exc:
@@ -134,9 +147,10 @@ class AsyncWebsocketPolicy:
     """asyncio WebSocket policy client; open with `await AsyncWebsocketPolicy.open(url)`."""
 
     def __init__(self, url: str, *, timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
-                 ready_url: str | None = None):
+                 ready_url: str | None = None, api_key: str | None = None):
         self.uri, self.base_url = ws_endpoint(url), http_base(ready_url or url)
         self.timeout_s, self.ready_timeout_s = timeout_s, ready_timeout_s
+        self._headers = auth_headers(api_key)  # for a server started with --api-key (default: $BLUEVLA_API_KEY)
         self._ws: websockets.asyncio.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
         self.reconnects = -1
@@ -151,9 +165,10 @@ class AsyncWebsocketPolicy:
     async def _connect(self) -> None:
         await wait_for_ready_async(self.base_url, self.ready_timeout_s)
         try:
-            ws = await websockets.asyncio.client.connect(self.uri, open_timeout=self.timeout_s, **_CONNECT_OPTIONS)
+            ws = await websockets.asyncio.client.connect(self.uri, open_timeout=self.timeout_s,
+                                                        additional_headers=self._headers, **_CONNECT_OPTIONS)
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
-            raise ServerUnavailable(f"cannot open {self.uri}: {exc}") from exc
+            raise _refused(self.uri, exc) from exc
         try:
             self.metadata = _decode_metadata(await asyncio.wait_for(ws.recv(), self.timeout_s))
         except (TimeoutError, ConnectionClosed, ServerError) as exc:

@@ -5,6 +5,8 @@ on the same machine, frames and sessions. Per server it starts its own `bluevla 
   (throughput, p50/p90/p99 per branch; client − server overhead);
 - head-of-line blocking: one forced-language session beside one forced-direct session, and each alone
   (`bluevla loadtest --mix language=1,direct=1`);
+- the client − server overhead of a plain client (the standard library's http.client) per frame, msgpack and
+  JSON with a base64 PNG;
 - optionally `bluevla bench-model` on the same backbone (--bench-model).
 
     python reports/measure_engine.py --out reports/engine.json              # tiny, 1/2/4/8 sessions (~8 min here)
@@ -40,6 +42,42 @@ def camera_frames(url: str):
     return load_frames(frames_dir=None, source="synthetic", count=16, image_size=tuple(info["image_size"]), seed=0)[0]
 
 
+def plain_overhead(url: str, frame, frames: int = 40) -> dict:
+    """Client − server time (the reply's server_timing.request_ms) with the standard library's http.client, one
+    keep-alive connection, direct frames: what a plain client sees, msgpack and JSON with a base64 PNG."""
+    import base64
+    import http.client
+    from urllib.parse import urlsplit
+
+    from bluevla.clients import protocol as P
+    from bluevla.clients.latency import latency_summary
+
+    host = urlsplit(url)
+    conn = http.client.HTTPConnection(host.hostname, host.port, timeout=60)
+    bodies = {
+        "msgpack": (P.packb(P.observation_to_wire(frame.image, frame.speed, frame.target_points, mode="direct")),
+                    P.CONTENT_TYPE_MSGPACK),
+        "json_png": (json.dumps({"image": base64.b64encode(P.encode_png(frame.image)).decode(), "speed": frame.speed,
+                                 "target_points": frame.target_points.tolist(), "mode": "direct"}).encode(),
+                     "application/json"),
+    }
+    out = {}
+    for name, (body, ctype) in bodies.items():
+        gaps = []
+        for i in range(frames + 5):
+            start = time.perf_counter()
+            conn.request("POST", "/v1/act", body=body, headers={"Content-Type": ctype})
+            response = conn.getresponse()
+            data = response.read()
+            client_ms = (time.perf_counter() - start) * 1e3
+            reply = P.unpackb(data) if name == "msgpack" else json.loads(data)
+            if i >= 5:  # the first few warm the connection up
+                gaps.append(client_ms - reply["server_timing"]["request_ms"])
+        out[name] = {"body_bytes": len(body), "overhead_ms": latency_summary(gaps)}
+    conn.close()
+    return out
+
+
 def measure_server(args, max_batch: int) -> dict:
     log = Path(args.logs) / f"serve_batch{max_batch}.log"
     serve = ["--backbone", args.backbone, "--max-batch", str(max_batch), "--queue-size", "16", "--log-level",
@@ -47,11 +85,14 @@ def measure_server(args, max_batch: int) -> dict:
     out: dict = {"max_batch": max_batch, "sessions": {}}
     with ServeProcess(serve, log, ready_timeout_s=args.ready_timeout) as server:
         frames = camera_frames(server.url)
+        out["plain_client"] = plain_overhead(server.url, frames[0])
         for n in args.sessions:
             config = LoadtestConfig(url=server.url, sessions=n, duration_s=args.duration, rounds=args.rounds,
                                     warmup=2, timeout_s=120.0, modes=("language", "direct", "gate"))
             report = asyncio.run(run_loadtest(config, frames))
             out["sessions"][str(n)] = {mode: _short(p) for mode, p in report["passes"].items()}
+            out["sessions"][str(n)]["speedup"] = {k: report.get(k) for k in (
+                "speedup", "ideal_speedup", "server_speedup", "server_ideal_speedup", "paired_ideal_speedup")}
             print(f"  max_batch {max_batch}, {n} sessions: " + ", ".join(
                 f"{m} {p['throughput']:.2f}/s" for m, p in report["passes"].items()), file=sys.stderr)
         config = LoadtestConfig(url=server.url, duration_s=args.mix_duration, rounds=args.rounds, warmup=2,
@@ -75,8 +116,13 @@ def goals(runs: dict[int, dict], sessions: list[int]) -> dict:
         "language_throughput_x": batched["sessions"][last]["language"]["throughput"]
         / batched["sessions"][first]["language"]["throughput"],
         "direct_p90_mixed_over_alone": batched["head_of_line"]["direct"]["ratios"]["latency_p90"],
-        "overhead_p50_ms_direct_1_session": batched["sessions"][first]["direct"]["overhead_ms"]["p50"],
+        "overhead_p50_ms_loadtest_client": batched["sessions"][first]["direct"]["overhead_ms"]["p50"],
+        "overhead_p50_ms_plain_client_msgpack": batched["plain_client"]["msgpack"]["overhead_ms"]["p50"],
+        "overhead_p50_ms_plain_client_json_png": batched["plain_client"]["json_png"]["overhead_ms"]["p50"],
     }
+    sp = batched["sessions"][first]["speedup"]
+    if sp.get("speedup") and sp.get("ideal_speedup"):
+        out["gate_speedup_over_ideal"] = sp["speedup"] / sp["ideal_speedup"]
     if single is not None:
         out["batch1_direct_p50_ms"] = single["sessions"][first]["direct"]["latency_ms"]["p50"]
         out["batched_direct_p50_ms"] = batched["sessions"][first]["direct"]["latency_ms"]["p50"]

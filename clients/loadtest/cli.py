@@ -92,10 +92,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--url: {exc}") from None
     import httpx
 
-    from bluevla.clients.policy_client import INFO_PATH, http_base
+    from bluevla.clients.policy_client import API_KEY_ENV, INFO_PATH, auth_headers, http_base
 
-    with httpx.Client(base_url=http_base(args.url), timeout=10.0, trust_env=False) as client:
-        info = client.get(INFO_PATH).json()
+    with httpx.Client(base_url=http_base(args.url), timeout=10.0, trust_env=False, headers=auth_headers()) as client:
+        response = client.get(INFO_PATH)
+        if response.status_code in (401, 403):
+            raise ValueError(f"--url: {args.url} refused {INFO_PATH} ({response.status_code}): set {API_KEY_ENV} "
+                             "to the server's API key")
+        info = response.json()
     image_size = tuple(info.get("image_size", (512, 1024)))
     frames, source = load_frames(frames_dir=args.frames_dir, source=args.source, count=args.distinct_frames,
                                  image_size=image_size, seed=args.seed)

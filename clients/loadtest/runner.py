@@ -25,7 +25,7 @@ import numpy as np
 from bluevla.clients.http_client import AsyncHttpPolicy
 from bluevla.clients.loadtest.frames import LoadFrame
 from bluevla.clients.loadtest.stats import PassRecord, compare_passes, paired_ideal_speedup, poisson_arrivals
-from bluevla.clients.policy_client import ClientError, http_base
+from bluevla.clients.policy_client import ClientError, auth_headers, http_base
 from bluevla.clients.protocol import MODES, Mode
 from bluevla.clients.ws_client import AsyncWebsocketPolicy
 
@@ -229,7 +229,8 @@ async def run_loadtest(
     runners = {mode: _PassRunner(config, frames, mode, lambda m=mode: on_frame(m)) for mode in config.modes}
     clients: dict[str, list] = {}
     server_counts: dict[str, dict[str, float]] = {}
-    async with httpx.AsyncClient(base_url=http_base(config.url), timeout=10.0, trust_env=False) as ops:
+    async with httpx.AsyncClient(base_url=http_base(config.url), timeout=10.0, trust_env=False,
+                                 headers=auth_headers()) as ops:
         try:
             for mode in config.modes:
                 clients[mode] = [await open_client(config) for _ in range(n_clients)]

@@ -33,6 +33,7 @@ from bluevla.clients.policy_client import (
     ACT_PATH,
     ClientError,
     ServerError,
+    auth_headers,
     encode_request,
     http_base,
     ws_endpoint,
@@ -207,7 +208,7 @@ class _Soak:
                 # the options of the WebSocket client (ws_client.py): no proxy, no compression, no size cap
                 async with websockets.asyncio.client.connect(
                         ws_endpoint(self.config.url), open_timeout=self.config.timeout_s, compression=None,
-                        max_size=None, proxy=None, ping_interval=None) as ws:
+                        max_size=None, proxy=None, ping_interval=None, additional_headers=auth_headers()) as ws:
                     await asyncio.wait_for(ws.recv(), self.config.timeout_s)  # the metadata
                     await ws.send(body)
                     try:
@@ -217,7 +218,7 @@ class _Soak:
                         pass
             else:
                 async with httpx.AsyncClient(base_url=http_base(self.config.url), timeout=self.config.timeout_s,
-                                             trust_env=False) as http:
+                                             trust_env=False, headers=auth_headers()) as http:
                     try:
                         response = await asyncio.wait_for(
                             http.post(ACT_PATH, content=body, headers={"content-type": content_type}), drop_after_s)
@@ -299,7 +300,8 @@ class _Soak:
             for client in clients:
                 await client.close()
             raise
-        async with httpx.AsyncClient(base_url=http_base(c.url), timeout=10.0, trust_env=False) as ops:
+        async with httpx.AsyncClient(base_url=http_base(c.url), timeout=10.0, trust_env=False,
+                                     headers=auth_headers()) as ops:
             before = await self._counters(ops)
             self.t0 = time.perf_counter()
             sampler = asyncio.ensure_future(self._sampler(ops))

@@ -100,7 +100,14 @@ def run(args: argparse.Namespace) -> int:
     from bluevla.clients.loadtest.report import write_json
     from bluevla.clients.loadtest.soak import SoakConfig, run_soak
     from bluevla.clients.loadtest.soak_report import build_report, format_summary
-    from bluevla.clients.policy_client import INFO_PATH, ClientError, ServerUnavailable, http_base, wait_for_ready
+    from bluevla.clients.policy_client import (
+        INFO_PATH,
+        ClientError,
+        ServerUnavailable,
+        auth_headers,
+        http_base,
+        wait_for_ready,
+    )
 
     window_s = args.window_s
     warmup_s = min(window_s, args.minutes * 30.0) if args.warmup_s is None else args.warmup_s
@@ -127,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
             wait_for_ready(config.url, args.ready_timeout)
         except ServerUnavailable as exc:
             raise ValueError(f"--url: {exc}") from None
-        with httpx.Client(base_url=http_base(config.url), timeout=10.0, trust_env=False) as client:
+        with httpx.Client(base_url=http_base(config.url), timeout=10.0, trust_env=False,
+                          headers=auth_headers()) as client:
             info = client.get(INFO_PATH).json()
         frames, source = load_frames(frames_dir=args.frames_dir, source=args.source, count=args.distinct_frames,
                                      image_size=tuple(info.get("image_size", (512, 1024))), seed=args.seed)

@@ -78,11 +78,15 @@ def service_info(url: str, timeout_s: float) -> dict[str, Any]:
     """GET /v1/info once the service is ready (also on WebSocket runs: it names the record folder)."""
     import httpx
 
-    from bluevla.clients.policy_client import INFO_PATH, http_base, wait_for_ready
+    from bluevla.clients.policy_client import API_KEY_ENV, INFO_PATH, auth_headers, http_base, wait_for_ready
 
     wait_for_ready(url, timeout_s)
-    with httpx.Client(base_url=http_base(url), timeout=30.0, trust_env=False) as client:
-        return client.get(INFO_PATH).json()
+    with httpx.Client(base_url=http_base(url), timeout=30.0, trust_env=False, headers=auth_headers()) as client:
+        response = client.get(INFO_PATH)
+        if response.status_code in (401, 403):
+            raise ValueError(f"--url: {url} refused {INFO_PATH} ({response.status_code}): set {API_KEY_ENV} to the "
+                             "server's API key")
+        return response.json()
 
 
 class LocalPolicy:

@@ -69,3 +69,37 @@ def test_info_says_whether_it_records_but_not_where(guarded, tmp_path_factory):
     info = guarded.get("/v1/info", headers={"authorization": f"Bearer {KEY}"}).json()
     assert info["service"]["recording"] is True and "record_dir" not in info["service"]
     assert "/" not in str(info["service"])  # no local path anywhere under service
+
+
+def test_every_client_sends_the_key_given_or_from_the_environment(tiny_policy, frame, monkeypatch):
+    """The bluevla clients (HTTP, WebSocket, blocking and asyncio) against a real server with --api-key."""
+    import asyncio
+
+    from bluevla.clients.http_client import AsyncHttpPolicy, HttpPolicy
+    from bluevla.clients.policy_client import API_KEY_ENV, ServerError
+    from bluevla.clients.ws_client import AsyncWebsocketPolicy, WebsocketPolicy
+
+    from serve_support import Prewarmed, free_port, live_server
+
+    settings = Settings(port=free_port(), api_key=KEY, log_level="warning")
+    obs = {"image": frame, "speed": 3.0, "target_points": [[5.0, 0.0], [10.0, 0.0]], "mode": "direct"}
+    monkeypatch.delenv(API_KEY_ENV, raising=False)
+    with live_server(create_app(settings, Prewarmed(tiny_policy)), settings) as base:
+        for no_key in (lambda: HttpPolicy(base), lambda: WebsocketPolicy(base)):
+            with pytest.raises(ServerError, match=API_KEY_ENV) as refused:  # a clear error naming the remedy
+                no_key()
+            assert refused.value.kind == "unauthorized" and refused.value.status == 401
+        for client in (HttpPolicy(base, api_key=KEY), WebsocketPolicy(base, api_key=KEY)):
+            assert client.metadata["backbone"] and client.infer(obs)["branch"] == "direct"
+            client.close()
+
+        async def both():
+            for opener in (AsyncHttpPolicy.open(base), AsyncWebsocketPolicy.open(base)):
+                client = await opener
+                try:
+                    assert (await client.infer(obs))["branch"] == "direct"
+                finally:
+                    await client.close()
+
+        monkeypatch.setenv(API_KEY_ENV, KEY)  # the environment variable, as the CLIs use it
+        asyncio.run(both())
