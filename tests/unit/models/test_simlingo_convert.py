@@ -4,102 +4,15 @@
 from __future__ import annotations
 
 import datetime
-import json
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from tokenizers import Tokenizer, models, pre_tokenizers
+from simlingo_release import ALPHA, IMG, PATCH, V_HEADS, VOCAB, C, D, R, write_release
 
 from bluevla.models.backbone import load_backbone, load_simlingo
 from bluevla.service.cli import main
-
-C, V_HEADS, V_FFN, IMG, PATCH = 8, 2, 16, 28, 14  # InternViT: width, heads, MLP, tile side, patch → 2×2 patches
-D, HEADS, KV, FFN = 16, 2, 1, 24  # Qwen2: hidden, heads, KV heads, FFN
-R, ALPHA = 4, 12.0  # LoRA: scaling α/r = 3 (SimLingo's real 64/32 = 2)
-BASE_SPECIALS = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<img>", "</img>", "<IMG_CONTEXT>"]
-VOCAB = 256 + len(BASE_SPECIALS)
-
-
-def simlingo_key_spec(D=D, HEADS=HEADS, KV=KV, IMG=IMG) -> dict[str, tuple[int, ...]]:  # noqa: N803
-    """SimLingo's state-dict names and shapes at small size: DrivingModel.{vision_model.image_encoder.model
-    (InternVLChatModel: vision_model, mlp1), language_model.model (PeftModel over Qwen2ForCausalLM), wp_encoder,
-    adaptors.{driving, language}}, one layer each."""
-    vit, lm = "vision_model.image_encoder.model.vision_model.", "language_model.model.base_model.model."
-    spec = {vit + "embeddings.class_embedding": (1, 1, C), vit + "embeddings.patch_embedding.weight": (C, 3, PATCH,
-            PATCH), vit + "embeddings.patch_embedding.bias": (C,),
-            vit + "embeddings.position_embedding": (1, 1 + (IMG // PATCH) ** 2, C)}  # CLS + patches
-    layer = vit + "encoder.layers.0."
-    spec |= {layer + "attn.qkv.weight": (3 * C, C), layer + "attn.qkv.bias": (3 * C,), layer + "attn.proj.weight":
-             (C, C), layer + "attn.proj.bias": (C,), layer + "ls1": (C,), layer + "ls2": (C,),
-             layer + "mlp.fc1.weight": (V_FFN, C), layer + "mlp.fc1.bias": (V_FFN,), layer + "mlp.fc2.weight":
-             (C, V_FFN), layer + "mlp.fc2.bias": (C,)}
-    spec |= {layer + f"norm{i}.{p}": (C,) for i in (1, 2) for p in ("weight", "bias")}
-    mlp1 = "vision_model.image_encoder.model.mlp1."
-    spec |= {mlp1 + "0.weight": (4 * C,), mlp1 + "0.bias": (4 * C,), mlp1 + "1.weight": (D, 4 * C),
-             mlp1 + "1.bias": (D,), mlp1 + "3.weight": (D, D), mlp1 + "3.bias": (D,)}
-    kv = KV * D // HEADS
-    linears = {"self_attn.q_proj": (D, D), "self_attn.k_proj": (kv, D), "self_attn.v_proj": (kv, D),
-               "self_attn.o_proj": (D, D), "mlp.gate_proj": (FFN, D), "mlp.up_proj": (FFN, D),
-               "mlp.down_proj": (D, FFN)}
-    for name, (out, inp) in linears.items():
-        p = lm + "model.layers.0." + name
-        spec |= {p + ".base_layer.weight": (out, inp), p + ".lora_A.default.weight": (R, inp),
-                 p + ".lora_B.default.weight": (out, R)}
-        if name in ("self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj"):
-            spec[p + ".base_layer.bias"] = (out,)
-    spec |= {lm + "model.layers.0.input_layernorm.weight": (D,), lm + "model.layers.0.post_attention_layernorm."
-             "weight": (D,), lm + "model.norm.weight": (D,), lm + "model.embed_tokens.weight": (VOCAB, D),
-             lm + "embed_tokens.weight": (VOCAB, D), lm + "lm_head.weight": (VOCAB, D),
-             "adaptors.language.embed_tokens.weight": (VOCAB, D), "adaptors.language.lm_head.weight": (VOCAB, D)}
-    spec |= {"wp_encoder.mlp.0.weight": (256, 2), "wp_encoder.mlp.0.bias": (256,), "wp_encoder.mlp.2.weight":
-             (512, 256), "wp_encoder.mlp.2.bias": (512,), "wp_encoder.mlp.4.weight": (D, 512),
-             "wp_encoder.mlp.4.bias": (D,)}
-    drv = "adaptors.driving."
-    spec |= {drv + "query_embeds_wps": (1, 20, D), drv + "query_embeds_speed": (1, 10, D),
-             drv + "route_head.0.weight": (512, D), drv + "route_head.0.bias": (512,), drv + "route_head.2.weight":
-             (256, 512), drv + "route_head.2.bias": (256,), drv + "route_head.4.weight": (2, 256),
-             drv + "speed_wps_head.0.weight": (256, D), drv + "speed_wps_head.0.bias": (256,),
-             drv + "speed_wps_head.2.weight": (2, 256)}
-    return spec
-
-
-def write_release(root, state=None, D=D, HEADS=HEADS, KV=KV, IMG=IMG):  # noqa: N803
-    """<root>/run/{.hydra/config.yaml, checkpoints/epoch=013.ckpt/pytorch_model.pt} and <root>/base."""
-    g = torch.Generator().manual_seed(0)
-    if state is None:
-        state = {k: torch.randn(shape, generator=g) * 0.5 for k, shape in simlingo_key_spec(D, HEADS, KV, IMG).items()}
-        lm = "language_model.model.base_model.model."
-        for alias in (lm + "embed_tokens.weight", lm + "lm_head.weight", "adaptors.language.embed_tokens.weight",
-                      "adaptors.language.lm_head.weight"):  # tied: one tensor stored under every name
-            state[alias] = state[lm + "model.embed_tokens.weight"].clone()
-    ckpt = root / "run" / "checkpoints" / "epoch=013.ckpt"
-    ckpt.mkdir(parents=True)
-    torch.save(state, ckpt / "pytorch_model.pt")
-    (root / "run" / ".hydra").mkdir()
-    (root / "run" / ".hydra" / "config.yaml").write_text(
-        "model:\n  speed_wps_mode: 2d\n  predict_route_as_wps: true\n  language_model:\n"
-        f"    variant: OpenGVLab/InternVL2-1B\n    lora: true\n    lora_alpha: {ALPHA}\n    lora_r: {R}\n"
-        "    lora_dropout: 0.1\n")
-    base = root / "base"
-    base.mkdir()
-    cfg = {"downsample_ratio": 0.5, "force_image_size": IMG, "ps_version": "v2", "select_layer": -1,
-           "vision_config": {"hidden_size": C, "num_hidden_layers": 1, "num_attention_heads": V_HEADS,
-                             "intermediate_size": V_FFN, "image_size": IMG, "patch_size": PATCH,
-                             "layer_norm_eps": 1e-6, "qkv_bias": True, "norm_type": "layer_norm",
-                             "qk_normalization": False},
-           "llm_config": {"architectures": ["Qwen2ForCausalLM"], "hidden_size": D, "num_hidden_layers": 1,
-                          "num_attention_heads": HEADS, "num_key_value_heads": KV, "intermediate_size": FFN,
-                          "vocab_size": VOCAB, "rms_norm_eps": 1e-6, "rope_theta": 1e6,
-                          "max_position_embeddings": 2048, "tie_word_embeddings": True}}
-    (base / "config.json").write_text(json.dumps(cfg))
-    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
-    tok = Tokenizer(models.BPE(vocab={ch: i for i, ch in enumerate(alphabet)}, merges=[]))
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    tok.add_special_tokens(BASE_SPECIALS)
-    tok.save(str(base / "tokenizer.json"))
-    return root / "run", base, state
 
 
 @pytest.fixture(scope="module")
