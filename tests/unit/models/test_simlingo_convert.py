@@ -181,3 +181,37 @@ def test_converted_896_wide_checkpoint_serves_a_frame_behind_the_released_gate(s
     with torch.no_grad():
         want = float(module(torch.from_numpy(d.hidden[None]))[0])
     assert d.hidden.shape == (896,) and abs(body["gate_prob"] - want) < 1e-4
+
+
+def _byte_chars() -> dict[int, str]:
+    """GPT-2's byte → character table of byte-level BPE, written out: printable Latin-1 bytes stand for
+    themselves, the other 68 take the code points from 256 up, in byte order."""
+    keep = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
+    table, extra = {b: chr(b) for b in keep}, 0
+    for b in range(256):
+        if b not in table:
+            table[b] = chr(256 + extra)
+            extra += 1
+    return table
+
+
+def test_prompt_ids_follow_simlingos_template_token_by_token(release):
+    """The converted tokenizer's prompt, against a list built by hand: each special token by its id, each byte of
+    the text by its byte-level symbol (the synthetic base vocabulary has no merges), in SimLingo's template order."""
+    from bluevla.models.prompt import PromptBuilder
+
+    tok = release[3].tokenizer
+    chars = _byte_chars()
+
+    def text(s: str) -> list[int]:
+        return [tok.token_to_id(chars[b]) for b in s.encode()]
+
+    def sp(name: str) -> list[int]:
+        return [tok.token_to_id(name)]
+
+    want = (sp("<|im_start|>") + text("user\n") + sp("<img>") + sp("<IMG_CONTEXT>") * 4 + sp("</img>")
+            + text("\nCurrent speed: 7.3 m/s. Target waypoint: ") + sp("<TARGET_POINT>") * 2
+            + text(". What should the ego do next?") + sp("<|im_end|>") + sp("<|im_start|>") + text("assistant\n"))
+    assert None not in want
+    assert PromptBuilder(tok).ids(7.26, 4).tolist() == want
+    assert release[3].eos_token_id == sp("<|im_end|>")[0]
