@@ -49,6 +49,9 @@ class BackboneConfig:
     camera_size: tuple[int, int] = (512, 1024)  # (H, W) of the camera frame the backbone expects (/v1/info)
     tile_grid: tuple[int, int] = (2, 1)  # (cols, rows) of tiles for `camera_size`; other aspects: see preprocess
     crop_bottom_fraction: float = 4.8 / 16  # rows cut from the bottom of the camera image
+    # JPEG round-trip at this quality for camera frames that do not arrive as JPEG (SimLingo's agent does it with
+    # OpenCV's default 95, "because the training data was saved as jpg"); None: the pixels as they come
+    jpeg_quality: int | None = None
     num_path_queries: int = 20  # path points ~1 m apart
     num_speed_queries: int = 10  # positions at 0.25 s steps
     target_point_hidden: tuple[int, int] = (256, 512)  # MLP 2→256→ReLU→512→ReLU→d

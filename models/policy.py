@@ -214,7 +214,7 @@ class Policy:
     def _inputs(self, frame: Frame) -> PromptInputs:
         cfg = self.cfg
         tiles = preprocess(frame.image, tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
-                           crop_bottom_fraction=cfg.crop_bottom_fraction)
+                           crop_bottom_fraction=cfg.crop_bottom_fraction, jpeg_quality=cfg.jpeg_quality)
         device, dtype = self.model.device, self.model.dtype
         return PromptInputs(
             pixels=torch.from_numpy(tiles.pixels).to(device, dtype),

@@ -25,6 +25,17 @@ class Tiles:
     cropped_size: tuple[int, int]  # (H, W) after the bottom crop
 
 
+def is_jpeg(image: np.ndarray | bytes | bytearray | memoryview) -> bool:
+    return isinstance(image, (bytes, bytearray, memoryview)) and bytes(image[:3]) == b"\xff\xd8\xff"
+
+
+def jpeg_round_trip(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """The frame as a JPEG file of this quality would give it back (4:2:0 chroma, libjpeg, as OpenCV writes)."""
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="JPEG", quality=quality, subsampling="4:2:0")
+    return np.asarray(Image.open(io.BytesIO(buffer.getvalue())).convert("RGB"))
+
+
 def decode_image(image: np.ndarray | bytes | bytearray | memoryview) -> np.ndarray:
     """RGB uint8 (H, W, 3) from JPEG/PNG bytes (size checked from the header, before decoding); an array
     passes through as it is (its dtype and shape were checked at the wire, or by `Frame`)."""
@@ -68,8 +79,12 @@ def preprocess(
     tile: int = 448,
     max_tiles: int = 2,
     crop_bottom_fraction: float = 4.8 / 16,
+    jpeg_quality: int | None = None,
 ) -> Tiles:
+    """`jpeg_quality`: round-trip a frame that did not arrive as JPEG through JPEG first (SimLingo's agent)."""
     rgb = decode_image(image)
+    if jpeg_quality is not None and not is_jpeg(image):
+        rgb = jpeg_round_trip(rgb, jpeg_quality)
     height, width = rgb.shape[:2]
     keep = height - int(height * crop_bottom_fraction)
     cropped = rgb[:keep]  # (keep, W, 3)

@@ -123,7 +123,13 @@ def read_base_config(base: Path) -> BackboneConfig:
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from exc
     return BackboneConfig(name="simlingo", vision=vision, language=language,
-                          downsample_ratio=float(raw.get("downsample_ratio", 0.5)), head_out_bias=False)
+                          downsample_ratio=float(raw.get("downsample_ratio", 0.5)), head_out_bias=False,
+                          jpeg_quality=SIMLINGO_JPEG_QUALITY)
+
+
+# SimLingo's CARLA agent (team_code/agent_simlingo.py, `tick`) passes every camera frame through
+# cv2.imencode('.jpg') + cv2.imdecode before preprocessing: OpenCV's default quality 95, 4:2:0 chroma
+SIMLINGO_JPEG_QUALITY = 95
 
 
 def read_tokenizer(base: Path) -> Tokenizer:

@@ -97,7 +97,7 @@ class SampleMaker:
     def __call__(self, data: Dataset, i: int) -> Sample:
         cfg = self.cfg
         tiles = preprocess(data.images[i], tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
-                           crop_bottom_fraction=cfg.crop_bottom_fraction)
+                           crop_bottom_fraction=cfg.crop_bottom_fraction, jpeg_quality=cfg.jpeg_quality)
         return Sample(
             pixels=torch.from_numpy(tiles.pixels),
             prompt_ids=self.prompts.ids(float(data.speed[i]), len(tiles.pixels) * cfg.tokens_per_tile),

@@ -215,3 +215,26 @@ def test_prompt_ids_follow_simlingos_template_token_by_token(release):
     assert None not in want
     assert PromptBuilder(tok).ids(7.26, 4).tolist() == want
     assert release[3].eos_token_id == sp("<|im_end|>")[0]
+
+
+def test_simlingo_frames_go_through_jpeg_as_its_agent_sends_them(release):
+    """SimLingo's agent JPEG-encodes every camera frame (quality 95) before preprocessing; a converted backbone
+    does the same for arrays and PNGs, and leaves frames that arrive as JPEG alone."""
+    import io
+
+    from PIL import Image
+
+    from bluevla.models.preprocess import jpeg_round_trip, preprocess
+
+    cfg = release[3].cfg
+    assert cfg.jpeg_quality == 95
+    rgb = np.random.default_rng(0).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    plain = preprocess(rgb, tile=IMG, max_tiles=2).pixels
+    converted = preprocess(rgb, tile=IMG, max_tiles=2, jpeg_quality=cfg.jpeg_quality).pixels
+    np.testing.assert_array_equal(converted, preprocess(jpeg_round_trip(rgb, 95), tile=IMG, max_tiles=2).pixels)
+    assert np.abs(converted - plain).max() > 0.1  # the artifacts are really there
+    buffer = io.BytesIO()
+    Image.fromarray(rgb).save(buffer, format="JPEG", quality=80)
+    jpeg = buffer.getvalue()  # already a JPEG: decoded once, not compressed again
+    np.testing.assert_array_equal(preprocess(jpeg, tile=IMG, max_tiles=2, jpeg_quality=95).pixels,
+                                  preprocess(jpeg, tile=IMG, max_tiles=2).pixels)
