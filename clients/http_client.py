@@ -68,16 +68,21 @@ class _NoReply(Exception):
     """The request failed on its connection before any reply: the server did not take the frame."""
 
 
+def _configure(client, url: str, fmt: str, timeout_s: float, ready_timeout_s: float, api_key: str | None) -> None:
+    """The settings both HTTP clients share: base URL, body format, timeouts, the API key header."""
+    if fmt not in FORMATS:
+        raise ValueError(f"--format: expected msgpack or json, got {fmt!r}")
+    client.base_url, client.fmt, client.timeout_s = http_base(url), fmt, timeout_s
+    client.ready_timeout_s, client._headers = ready_timeout_s, auth_headers(api_key)
+
+
 class HttpPolicy(PolicyClient):
     """Blocking HTTP policy client."""
 
     def __init__(self, url: str, *, fmt: str = "msgpack", timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
                  api_key: str | None = None):
         """`api_key`: for a server started with --api-key (default: $BLUEVLA_API_KEY, if set)."""
-        if fmt not in FORMATS:
-            raise ValueError(f"--format: expected msgpack or json, got {fmt!r}")
-        self.base_url, self.fmt, self.timeout_s, self.ready_timeout_s = http_base(url), fmt, timeout_s, ready_timeout_s
-        self._headers = auth_headers(api_key)
+        _configure(self, url, fmt, timeout_s, ready_timeout_s, api_key)
         wait_for_ready(self.base_url, ready_timeout_s)
         self._client = self._open()
         self.metadata = info_from(self._client.get(INFO_PATH))
@@ -139,10 +144,7 @@ class AsyncHttpPolicy:
     def __init__(self, url: str, *, fmt: str = "msgpack", timeout_s: float = 30.0, ready_timeout_s: float = 60.0,
                  api_key: str | None = None):
         """`api_key`: for a server started with --api-key (default: $BLUEVLA_API_KEY, if set)."""
-        if fmt not in FORMATS:
-            raise ValueError(f"--format: expected msgpack or json, got {fmt!r}")
-        self.base_url, self.fmt, self.timeout_s, self.ready_timeout_s = http_base(url), fmt, timeout_s, ready_timeout_s
-        self._headers = auth_headers(api_key)
+        _configure(self, url, fmt, timeout_s, ready_timeout_s, api_key)
         self._client = self._new_client()
         self.metadata: dict[str, Any] = {}
         self.reconnects = 0
