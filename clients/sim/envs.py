@@ -95,12 +95,17 @@ def clear_wrecks(env: Any) -> int:
 
 
 def _private_runtime_dir() -> None:
-    """SDL (pygame) complains on stderr when XDG_RUNTIME_DIR is unset; give it a private temporary one."""
+    """SDL (pygame) complains on stderr when XDG_RUNTIME_DIR is unset; give it a private temporary one, removed
+    when the process exits (one per sim process otherwise piles up in /tmp)."""
+    import atexit
     import os
+    import shutil
     import tempfile
 
     if not os.environ.get("XDG_RUNTIME_DIR"):
-        os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="bluevla-sdl-")  # mode 0700
+        path = tempfile.mkdtemp(prefix="bluevla-sdl-")  # mode 0700
+        os.environ["XDG_RUNTIME_DIR"] = path
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
 
 
 def _env_class(env_id: str) -> type:
