@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
 import torch
 from transformers import DynamicCache
@@ -22,15 +22,12 @@ from bluevla.models.decoders import Generation, TextStream
 from bluevla.models.prefill import queries_after
 from bluevla.models.types import OnToken
 
-if TYPE_CHECKING:
-    from bluevla.models.policy import FrameRun
-
 
 @dataclass
 class Row:
     """One frame's text in progress."""
 
-    run: FrameRun  # the policy's frame: its `prefill`, and its `generation` once done
+    run: Any  # the policy's FrameRun (models/policy.py imports this module): prefill, clock, generation
     stream: TextStream
     token: int  # the last chosen token: not in the cache yet
     length: int  # positions in the cache that are this row's own (padding not counted)
