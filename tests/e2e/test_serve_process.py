@@ -89,14 +89,17 @@ def test_json_msgpack_and_sse_over_http(http):
 
 
 def test_every_bad_http_request_is_refused_and_the_next_is_served(http):
-    for case in http_cases(FRAME, LIMIT):
-        if not case.wire:
-            continue
+    """Against a real process. Each refusal is followed by a liveness check, and every 8th (and the last) by a
+    good frame through the model (tests/service/test_errors.py serves a frame after every single kind in process)."""
+    cases = [c for c in http_cases(FRAME, LIMIT) if c.wire]
+    for i, case in enumerate(cases):
         body = iter(case.body) if isinstance(case.body, list) else case.body
         r = http.request(case.method, case.path, content=body, headers=case.headers)
         assert r.status_code == case.status, (case.name, r.text)
         assert (r.json()["error"]["kind"], r.json()["error"]["field"]) == (case.kind, case.field), case.name
-        assert http.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK).status_code == 200, case.name
+        assert http.get("/readyz").status_code == 200, case.name
+        if i % 8 == 7 or i == len(cases) - 1:
+            assert http.post("/v1/act", content=msgpack_body(FRAME), headers=MSGPACK).status_code == 200, case.name
     assert value(scrape(http.get("/metrics").text), "bluevla_errors_total", kind="internal") == 0
 
 

@@ -112,12 +112,15 @@ def test_modes_and_threshold(tiny_policy, frame):
 
 
 def test_reference_strategy_decides_the_same(tiny_policy, frame):
+    from bluevla.models.policy import Policy
     from bluevla.models.reference import ReferencePolicy
 
-    reference = ReferencePolicy(tiny_policy.model, tiny_policy.gate)
-    assert reference.info().strategy == "reference" and tiny_policy.info().strategy == "fused"
+    # 12 tokens: the reference recomputes the whole sequence per token, so a full 100-token text costs ~20 s here
+    reference = ReferencePolicy(tiny_policy.model, tiny_policy.gate, max_new_tokens=12)
+    fused_policy = Policy(tiny_policy.model, tiny_policy.gate, max_new_tokens=12)
+    assert reference.info().strategy == "reference" and fused_policy.info().strategy == "fused"
     for mode in ("direct", "gate"):
-        fused = tiny_policy.infer(as_frame(frame, mode))
+        fused = fused_policy.infer(as_frame(frame, mode))
         ref = reference.infer(as_frame(frame, mode))
         assert fused.language == ref.language
         np.testing.assert_allclose(ref.hidden, fused.hidden, atol=1e-5)
