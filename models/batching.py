@@ -179,11 +179,3 @@ def _pad_left(x: torch.Tensor, width: int) -> torch.Tensor:
     shape[dim] = missing
     return torch.cat([x.new_zeros(shape), x], dim=dim)
 
-
-def decode_all(batch: DecodeBatch, runs: list, on_token: list[OnToken | None] | None = None) -> None:
-    """Decode `runs` (FrameRuns whose gate chose language) to the end in one batch, for tests and benchmarks;
-    the worker instead interleaves `add` and `step` with admitting new frames."""
-    for run, callback in zip(runs, on_token or [None] * len(runs)):
-        batch.add(run, on_token=callback)
-    while batch.rows:
-        batch.step()
