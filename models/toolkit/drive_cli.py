@@ -19,6 +19,15 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
+def _dirs(text: str) -> list[Path]:
+    """"runs/a,runs/b" → existing folders (argparse names the one missing)."""
+    dirs = [Path(part) for part in text.split(",") if part]
+    for d in dirs:
+        if not d.is_dir():
+            raise argparse.ArgumentTypeError(f"{d}: no such folder")
+    return dirs
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train-backbone", help="collect expert data on highway-env and train a backbone preset")
     sub = p.add_subparsers(dest="action", metavar="ACTION")
@@ -30,14 +39,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="traffic seeds, e.g. 0-17 or 90,91 (each drives route episode = seed); < 1000 [0-17]")
     c.add_argument("--backbone", default="drive", help="preset whose camera size is rendered [drive]")
     c.add_argument("--workers", type=int, default=1, help="processes [1]")
+    c.add_argument("--driver", metavar="BACKBONE",
+                   help="DAgger: this trained backbone (preset or directory) drives, the expert labels [the expert "
+                        "drives, with perturbations]")
     c.add_argument("--no-progress", dest="progress", action="store_false")
     c.set_defaults(func=_collect)
 
     t = sub.add_parser("train", help="train a preset from scratch on shards and write a shippable directory")
-    t.add_argument("--data", type=Path, required=True, metavar="DIR", help="training shards")
+    t.add_argument("--data", type=_dirs, required=True, metavar="DIR[,DIR…]", help="training shards (folders)")
     t.add_argument("--val", type=Path, metavar="DIR", help="held-out shards (validation, gate calibration)")
     t.add_argument("--out", type=Path, required=True, metavar="DIR", help="backbone directory to write")
     t.add_argument("--backbone", default="drive", help="preset to train [drive]")
+    t.add_argument("--init", type=Path, metavar="DIR",
+                   help="go on from this backbone directory's weights (a DAgger round) [fresh weights from --seed]")
     t.add_argument("--steps", type=int, default=200)
     t.add_argument("--warmup", type=int, default=20, help="linear warm-up steps [20]")
     t.add_argument("--batch-size", dest="batch_size", type=int, default=8)
@@ -64,8 +78,8 @@ def _collect(args: argparse.Namespace) -> int:
 
     hw = preset(args.backbone).camera_size
     summary = collect(args.scenarios.split(","), args.seeds, args.out, hw, workers=args.workers,
-                      progress=args.progress)
-    print(json.dumps({k: summary[k] for k in ("camera_hw", "seeds", "frames", "scenarios")}, indent=2))
+                      driver=args.driver, progress=args.progress)
+    print(json.dumps({k: summary[k] for k in ("camera_hw", "seeds", "driver", "frames", "scenarios")}, indent=2))
     return 0
 
 
@@ -77,7 +91,7 @@ def _train(args: argparse.Namespace) -> int:
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
                     warmup_steps=args.warmup)
     summary = run_training(preset(args.backbone), args.data, args.val, args.out, c, log_path=args.log,
-                           summary_path=args.json, progress=args.progress)
+                           summary_path=args.json, progress=args.progress, init_dir=args.init)
     print(json.dumps({k: summary.get(k) for k in ("first", "last", "validation", "gate", "weights_mb",
                                                    "train_minutes")}, indent=2))
     return 0

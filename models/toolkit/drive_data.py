@@ -9,6 +9,11 @@ Covariate shift (DAgger-style): what is *executed* is sometimes perturbed — fo
 sideways by up to `lateral_m` and the speed waypoints scaled by up to ±`speed_frac` — while the label stays the
 expert's clean answer from the state the perturbation led to, so the model sees how to recover.
 
+DAgger proper (`driver=` a trained backbone): the model drives, in direct mode, exactly as it would behind the
+service, and every state it reaches is labelled with the expert's answer from there, so the data covers the
+model's own mistakes (the merge point it enters too fast, the exit lane change it starts beside a car) and what the
+expert would have done instead. An episode ends where the model's drive ends (a collision included).
+
 Shards: one compressed npz per job (`<scenario>_s<seed>.npz`), arrays only (loaded with allow_pickle=False):
 images (n, H, W, 3) uint8, speed (n,), target_points (n, 2, 2), route (n, 20, 2), speed_wps (n, 10, 2) float32,
 text (n,) unicode, perturbed (n,) bool, frame (n,) int32; plus scalars scenario, seed, status.
@@ -67,8 +72,41 @@ class PerturbedExpert:
         return {**clean, "route": route, "speed_wps": clean["speed_wps"] * self._speed}
 
 
-def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, int], noise: dict[str, Any]) -> dict:
-    """Drive route `episode = seed` of `scenario` with traffic `seed`; write its shard; return a summary row."""
+class ModelDriven(PerturbedExpert):
+    """DAgger: records the expert's clean reply as the label and returns the model's own direct-mode decision."""
+
+    def __init__(self, expert: Any, policy: Any) -> None:
+        super().__init__(expert, NoiseConfig(start_prob=0.0), np.random.default_rng(0))
+        self.policy = policy
+
+    def infer(self, obs: dict) -> dict:
+        from bluevla.models.types import Frame
+
+        super().infer(obs)  # the label (start_prob 0: never perturbed)
+        d = self.policy.infer(Frame(obs["image"], float(obs["speed"]), np.asarray(obs["target_points"], np.float32),
+                                    mode="direct"))
+        return {"route": d.route, "speed_wps": d.speed_wps, "text": "", "gate_prob": d.gate_prob,
+                "language": False, "mode": "direct"}
+
+
+_POLICIES: dict[str, Any] = {}  # per worker process: the driving model, loaded once
+
+
+def _driving_policy(backbone: str) -> Any:
+    if backbone not in _POLICIES:
+        import torch
+
+        from bluevla.models import load_policy
+
+        torch.set_num_threads(1)  # one process per core
+        _POLICIES[backbone] = load_policy(backbone, device="cpu")
+    return _POLICIES[backbone]
+
+
+def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, int], noise: dict[str, Any],
+                driver: str | None = None) -> dict:
+    """Drive route `episode = seed` of `scenario` with traffic `seed`; write its shard; return a summary row.
+    `driver`: a backbone (preset or directory) that drives while the expert labels (DAgger); None: the expert."""
     from bluevla.clients.sim.episode import run_episode
     from bluevla.clients.sim.expert import Expert
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
@@ -77,15 +115,18 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
         raise ValueError(f"collect: training seed {seed} overlaps the evaluation seeds (>= {EVAL_SEED_FLOOR})")
     sc = get_scenario(scenario)
     episode = seed
-    driver = PerturbedExpert(Expert(), NoiseConfig(**noise),
-                             np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
+    if driver is None:
+        agent = PerturbedExpert(Expert(), NoiseConfig(**noise),
+                                np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
+    else:
+        agent = ModelDriven(Expert(), _driving_policy(driver))
     env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6))
     try:
         out = run_episode(env, sc, episode, seed=seed, mode="direct", route_id=route_id(scenario, episode),
-                          infer=driver.infer, camera_hw=camera_hw, on_start=driver.begin, render=True)
+                          infer=agent.infer, camera_hw=camera_hw, on_start=agent.begin, render=True)
     finally:
         env.close()
-    rows = driver.rows
+    rows = agent.rows
     path = Path(out_dir) / f"{scenario}_s{seed:03d}.npz"
     np.savez_compressed(
         path, images=np.stack([r["image"] for r in rows]),
@@ -101,8 +142,10 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
 
 
 def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,
-            workers: int = 1, noise: NoiseConfig | None = None, progress: bool = True) -> dict[str, Any]:
-    """All (scenario, seed) jobs, `workers` processes at a time; writes `out_dir/collect.json` and returns it."""
+            workers: int = 1, noise: NoiseConfig | None = None, driver: str | None = None,
+            progress: bool = True) -> dict[str, Any]:
+    """All (scenario, seed) jobs, `workers` processes at a time; writes `out_dir/collect.json` and returns it.
+    `driver`: see `collect_job` (DAgger with a trained backbone at the wheel)."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -115,7 +158,8 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), unit="route", desc="collect", disable=not progress)
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d) for s, seed in jobs]
+        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d, driver)
+                   for s, seed in jobs]
         for f in futures:
             rows.append(f.result())
             bar.update(1)
@@ -125,16 +169,19 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
                        "frames": sum(r["frames"] for r in rows if r["scenario"] == s),
                        "completed": sum(r["scenario"] == s and r["status"] == "Completed" for r in rows)}
                    for s in scenarios}
-    summary = {"camera_hw": list(camera_hw), "seeds": [min(seeds), max(seeds)], "noise": noise_d,
+    summary = {"camera_hw": list(camera_hw), "seeds": [min(seeds), max(seeds)], "driver": driver or "expert",
+               "noise": noise_d if driver is None else None,
                "frames": sum(r["frames"] for r in rows), "scenarios": by_scenario, "jobs": rows}
     (out_dir / "collect.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def load_shards(data_dir: str | Path) -> dict[str, np.ndarray]:
-    """All shards of a folder concatenated (sorted by name, so the order is fixed); `scenario` per row added."""
+def load_shards(data_dir: str | Path | list[str | Path]) -> dict[str, np.ndarray]:
+    """All shards of a folder (or of several, in the order given) concatenated, each folder's sorted by name, so
+    the order is fixed; `scenario` per row added."""
+    dirs = data_dir if isinstance(data_dir, list) else [data_dir]
     arrays: dict[str, list[np.ndarray]] = {}
-    for path in sorted(Path(data_dir).glob("*.npz")):
+    for path in [p for d in dirs for p in sorted(Path(d).glob("*.npz"))]:
         with np.load(path, allow_pickle=False) as z:
             n = len(z["speed"])
             for key in ("images", "speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
@@ -142,5 +189,6 @@ def load_shards(data_dir: str | Path) -> dict[str, np.ndarray]:
             arrays.setdefault("scenario", []).append(np.full(n, str(z["scenario"]), dtype="<U16"))
             arrays.setdefault("seed", []).append(np.full(n, int(z["seed"]), dtype=np.int32))
     if not arrays:
-        raise FileNotFoundError(f"{data_dir}: no .npz shards (run `bluevla train-backbone collect` first)")
+        raise FileNotFoundError(f"{', '.join(map(str, dirs))}: no .npz shards "
+                                "(run `bluevla train-backbone collect` first)")
     return {k: np.concatenate(v) for k, v in arrays.items()}

@@ -39,10 +39,14 @@ def calibrate_shipped_gate(out_dir: Path, val: Dataset, n_frames: int = GATE_CAL
     return {"threshold": gate.threshold, "frames": len(idx), "sha256": gate.sha256}
 
 
-def run_training(cfg: BackboneConfig, data_dir: Path, val_dir: Path | None, out_dir: Path, c: TrainConfig, *,
-                 log_path: Path | None = None, summary_path: Path | None = None,
-                 progress: bool = True) -> dict[str, Any]:
-    """Train on `data_dir`'s shards (held out: `val_dir`'s, or seeds >= c.val_seeds_from), ship into `out_dir`."""
+def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path | None, out_dir: Path,
+                 c: TrainConfig, *, log_path: Path | None = None, summary_path: Path | None = None,
+                 progress: bool = True, init_dir: Path | None = None) -> dict[str, Any]:
+    """Train on `data_dir`'s shards (one folder or several; held out: `val_dir`'s, or seeds >= c.val_seeds_from),
+    ship into `out_dir`. `init_dir`: a backbone directory to go on from (a DAgger round) instead of fresh weights."""
+    init = load_backbone_dir(init_dir) if init_dir is not None else None
+    if init is not None:
+        init.float()
     data = make_dataset(load_shards(data_dir))
     if val_dir is not None:
         train_set, val = data, make_dataset(load_shards(val_dir))
@@ -50,7 +54,9 @@ def run_training(cfg: BackboneConfig, data_dir: Path, val_dir: Path | None, out_
         from bluevla.models.toolkit.drive_train import split
 
         train_set, val = split(data, c.val_seeds_from)
-    model, summary = train(cfg, train_set, c, log_path=log_path, val=val, progress=progress)
+    model, summary = train(cfg, train_set, c, log_path=log_path, val=val, progress=progress, init=init)
+    summary["init"] = str(init_dir) if init_dir is not None else None
+    summary["data"] = [str(d) for d in (data_dir if isinstance(data_dir, list) else [data_dir])]
     out_dir = Path(out_dir)
     half = copy.deepcopy(model).half()
     save_backbone(half, out_dir)

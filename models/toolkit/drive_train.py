@@ -159,12 +159,16 @@ def batch_order(data: Dataset, c: TrainConfig) -> np.ndarray:
 
 
 def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path | None = None,
-          val: Dataset | None = None, progress: bool = True) -> tuple[SimLingoBackbone, dict[str, Any]]:
-    """Train a fresh backbone of `cfg` (weights seeded by `c.seed`) for `c.steps` steps; returns it and a summary."""
+          val: Dataset | None = None, progress: bool = True,
+          init: SimLingoBackbone | None = None) -> tuple[SimLingoBackbone, dict[str, Any]]:
+    """Train a fresh backbone of `cfg` (weights seeded by `c.seed`) for `c.steps` steps, or go on from `init`'s
+    weights (a DAgger round: the same architecture, a new schedule); returns it and a summary."""
     from tqdm import tqdm
 
     torch.manual_seed(c.seed)
-    model = build_backbone(dataclasses.replace(cfg, seed=c.seed))
+    if init is not None and init.cfg.to_json() != dataclasses.replace(cfg, seed=init.cfg.seed).to_json():
+        raise ValueError(f"init: its config ({init.cfg.name}) differs from the preset being trained ({cfg.name})")
+    model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
     make = SampleMaker(model)
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]

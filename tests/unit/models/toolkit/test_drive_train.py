@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from bluevla.models.backbone import build_backbone
@@ -13,7 +14,7 @@ from bluevla.models.default_gate import _NoGate
 from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.toolkit.drive_batch import layout, packed_forward
-from bluevla.models.toolkit.drive_data import load_shards
+from bluevla.models.toolkit.drive_data import ModelDriven, load_shards
 from bluevla.models.toolkit.drive_eval import token_accuracy
 from bluevla.models.toolkit.drive_train import (
     Dataset,
@@ -121,3 +122,57 @@ def test_bf16_autocast_only_where_the_cpu_has_native_bf16():
 def test_token_accuracy_counts_missing_tokens_as_wrong():
     assert token_accuracy([1, 2, 3], [1, 2, 3]) == 1.0
     assert token_accuracy([1, 9], [1, 2, 3, 4]) == 0.25
+
+
+def test_a_dagger_round_goes_on_from_the_given_weights_and_refuses_another_shape():
+    data = toy_dataset()
+    config = TrainConfig(steps=6, batch_size=8, lr=3e-3, warmup_steps=2, seed=0, bf16_autocast=False,
+                         balance_scenarios=False)
+    first, _ = train(SMALL, data, config, progress=False)
+    before = {k: v.clone() for k, v in first.state_dict().items()}
+    again, summary = train(SMALL, data, dataclasses.replace(config, steps=3), progress=False, val=data, init=first)
+    assert again is first  # trained in place, not rebuilt from the seed
+    changed = [k for k, v in again.state_dict().items() if not torch.equal(v, before[k])]
+    assert changed and summary["first"]["loss"] < 0.9 * 38.0  # starts where the first round ended, not from scratch
+    other = dataclasses.replace(SMALL, num_speed_queries=SMALL.num_speed_queries + 1)
+    with pytest.raises(ValueError, match="init"):
+        train(other, data, config, progress=False, init=first)
+
+
+class _FixedExpert:
+    """The label side of a DAgger step: always the same clean answer."""
+
+    def begin(self, env, plan):
+        pass
+
+    def infer(self, obs):
+        return {"route": np.full((20, 2), 7.0, np.float32), "speed_wps": np.full((10, 2), 3.0, np.float32),
+                "text": "Keeping the lane at 20 m/s."}
+
+
+def test_model_driven_collection_executes_the_model_and_records_the_expert():
+    torch.manual_seed(0)
+    data = toy_dataset(2)
+    policy = Policy(build_backbone(SMALL), _NoGate())
+    agent = ModelDriven(_FixedExpert(), policy)
+    obs = {"image": data.images[0], "speed": 12.0, "target_points": data.target_points[0], "frame": 4}
+    executed = agent.infer(obs)
+    model = policy.infer(Frame(data.images[0], 12.0, data.target_points[0], mode="direct"))
+    np.testing.assert_allclose(executed["route"], model.route)  # what drives is the model ...
+    np.testing.assert_allclose(executed["speed_wps"], model.speed_wps)
+    [row] = agent.rows  # ... what is learnt is the expert's answer from that state
+    assert float(row["route"][0, 0]) == 7.0 and row["text"].startswith("Keeping") and not row["perturbed"]
+
+
+def test_shards_of_several_folders_load_in_the_order_given(tmp_path):
+    data = toy_dataset(3)
+    for name, seed in (("a", 1), ("b", 2)):
+        (tmp_path / name).mkdir()
+        np.savez_compressed(tmp_path / name / "toy_s000.npz", images=data.images, speed=data.speed,
+                            target_points=data.target_points, route=data.route, speed_wps=data.speed_wps,
+                            text=data.text, perturbed=np.zeros(3, bool), frame=np.arange(3),
+                            scenario=np.array("merge"), seed=np.array(seed))
+    loaded = load_shards([tmp_path / "b", tmp_path / "a"])
+    assert loaded["seed"].tolist() == [2, 2, 2, 1, 1, 1]
+    with pytest.raises(FileNotFoundError, match="no .npz shards"):
+        load_shards([tmp_path])
