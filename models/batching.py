@@ -5,8 +5,10 @@ frames' caches become one batch cache, left-padded to the longest prompt. A step
 token at its own position (`position_ids`), with an attention mask that hides the padding, and reads back only
 the chosen tokens. The batch cache is rebuilt only when rows join (the padding grows) and rows are selected out
 when they finish; a finished row's keys and values are cut from the batch (padding dropped) for its action pass,
-which is then exactly the one-frame path's `queries_after`. A row's tokens, hidden states and action equal the
-one-frame path's up to float rounding (a test checks tokens exactly and the rest within 1e-5).
+which is then exactly the one-frame path's `queries_after`. The batch cache's layers keep room for the whole text
+budget (`RoomyLayer`), so a step writes its one new position in place instead of copying the cache (HF's
+DynamicLayer concatenates: at 8 rows that copy was ~15 % of a step on a CPU). A row's tokens, hidden states and
+action equal the one-frame path's up to float rounding (a test checks tokens exactly and the rest within 1e-5).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 
 import torch
 from transformers import DynamicCache
+from transformers.cache_utils import DynamicLayer
 
 from bluevla.models.decoders import Generation, TextStream
 from bluevla.models.prefill import queries_after
@@ -45,9 +48,56 @@ def _greedy_rows(model, hidden: torch.Tensor) -> list[int]:
     return torch.argmax(model.logits(hidden), dim=-1).tolist()
 
 
-def _cache_of(config, keys: list[torch.Tensor], values: list[torch.Tensor]) -> DynamicCache:
-    """A DynamicCache holding these per-layer tensors as they are (no copy)."""
+class RoomyLayer(DynamicLayer):
+    """A DynamicLayer whose keys and values sit at the front of a longer buffer: `update` writes the new positions
+    into the free room (nothing cached is copied) and grows the buffer only when the room runs out. `keys` and
+    `values` are views of the filled part, so whatever HF reads (lengths, masks, attention) sees a plain cache."""
+
+    def __init__(self, keys: torch.Tensor, values: torch.Tensor, room: int):
+        super().__init__()
+        self.lazy_initialization(keys, values)
+        self.room = room
+        self._store(keys, values)
+
+    def _store(self, keys: torch.Tensor, values: torch.Tensor) -> None:
+        b, h, n, d = keys.shape
+        self._k = keys.new_empty((b, h, n + self.room, d))
+        self._v = values.new_empty((b, h, n + self.room, d))
+        self._k[:, :, :n], self._v[:, :, :n] = keys, values
+        self._filled(n)
+
+    def _filled(self, n: int) -> None:
+        self._n = n
+        self.keys, self.values = self._k[:, :, :n], self._v[:, :, :n]
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs):
+        n, new = self._n, key_states.shape[-2]
+        if n + new > self._k.shape[2]:
+            self._store(self.keys, self.values)  # out of room: a longer buffer (one copy)
+        self._k[:, :, n : n + new] = key_states
+        self._v[:, :, n : n + new] = value_states
+        self._filled(n + new)
+        return self.keys, self.values
+
+    def crop(self, tokens_to_remove: int) -> None:
+        if tokens_to_remove > 0:
+            raise ValueError("RoomyLayer.crop: give the number of positions to remove as a negative count")
+        self._filled(self._n + tokens_to_remove)
+
+    def batch_select_indices(self, indices: torch.Tensor) -> None:
+        raise NotImplementedError("RoomyLayer: select rows by building a new cache (DecodeBatch._leave does)")
+
+    def batch_repeat_interleave(self, repeats: int) -> None:
+        raise NotImplementedError("RoomyLayer: repeat rows by building a new cache")
+
+
+def _cache_of(config, keys: list[torch.Tensor], values: list[torch.Tensor], room: int = 0) -> DynamicCache:
+    """A DynamicCache holding these per-layer tensors: as they are (no copy) with `room=0`, else copied once into
+    buffers with `room` free positions after them (`RoomyLayer`)."""
     cache = DynamicCache(config=config)
+    if room:
+        cache.layers = [RoomyLayer(k, v, room) for k, v in zip(keys, values)]
+        return cache
     for layer, k, v in zip(cache.layers, keys, values):
         layer.lazy_initialization(k, v)
         layer.keys, layer.values = k, v
@@ -69,6 +119,10 @@ class DecodeBatch:
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def _room(self) -> int:
+        """Free positions a (re)built batch cache keeps: enough for any row's whole text, so a step never copies."""
+        return self.max_new_tokens + 1
 
     def _tensors(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         return [la.keys for la in self._cache.layers], [la.values for la in self._cache.layers]
@@ -93,7 +147,7 @@ class DecodeBatch:
         token = torch.tensor([row.token], device=device)
         position = torch.tensor([[row.length]], device=device)
         if not self.rows:
-            self._cache, self._mask = _cache_of(self.config, keys, values), own
+            self._cache, self._mask = _cache_of(self.config, keys, values, self._room()), own
             self._tokens, self._positions = token, position
         else:
             width = max(self._mask.shape[1], row.length)
@@ -102,6 +156,7 @@ class DecodeBatch:
                 self.config,
                 [torch.cat([_pad_left(a, width), _pad_left(b, width)]) for a, b in zip(old_k, keys)],
                 [torch.cat([_pad_left(a, width), _pad_left(b, width)]) for a, b in zip(old_v, values)],
+                self._room(),
             )
             self._mask = torch.cat([_pad_left(self._mask, width), _pad_left(own, width)])
             self._tokens, self._positions = torch.cat([self._tokens, token]), torch.cat([self._positions, position])
@@ -163,7 +218,7 @@ class DecodeBatch:
         index = torch.tensor(keep, device=self._mask.device)
         trim = width - max(r.length for r in self.rows)  # padding that every remaining row has
         self._cache = _cache_of(self.config, [k.index_select(0, index)[:, :, trim:] for k in keys],
-                                [v.index_select(0, index)[:, :, trim:] for v in values])
+                                [v.index_select(0, index)[:, :, trim:] for v in values], self._room())
         self._mask = self._mask.index_select(0, index)[:, trim:]
         self._tokens, self._positions = self._tokens.index_select(0, index), self._positions.index_select(0, index)
         return gone

@@ -111,3 +111,33 @@ def test_a_bfloat16_backbone_serves_both_branches_close_to_float32(tiny_policy, 
         np.testing.assert_allclose(b.hidden, a.hidden, atol=0.1)
     with pytest.raises(ValueError, match="dtype"):
         load_policy("tiny", dtype="int8")
+
+
+def test_a_step_writes_into_the_cache_in_place_and_it_grows_when_out_of_room():
+    import torch
+
+    from bluevla.models.batching import RoomyLayer
+
+    keys, values = torch.randn(2, 1, 5, 4), torch.randn(2, 1, 5, 4)
+    layer = RoomyLayer(keys, values, room=2)
+    buffer = layer._k.data_ptr()
+    for step in range(3):
+        k, v = torch.full((2, 1, 1, 4), float(step)), torch.full((2, 1, 1, 4), -float(step))
+        out_k, out_v = layer.update(k, v)
+        assert out_k.shape[2] == 6 + step and layer.get_seq_length() == 6 + step
+        assert torch.equal(out_k[:, :, :5], keys) and torch.equal(out_v[:, :, -1:], v)
+        assert (layer._k.data_ptr() == buffer) == (step < 2)  # two steps in the room, the third copies once
+    layer.crop(-3)
+    assert torch.equal(layer.keys, keys) and layer.get_seq_length() == 5
+
+
+def test_the_batch_cache_keeps_room_for_the_whole_text(policy, frames):
+    runs = policy.begin(frames[:2])
+    batch = policy.decode_batch()
+    for run in runs:
+        batch.add(run)
+    layer = batch._cache.layers[0]
+    buffer = layer._k.data_ptr()
+    for _ in range(5):
+        batch.step()
+    assert batch._cache.layers[0]._k.data_ptr() == buffer  # no step reallocated the cache
