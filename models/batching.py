@@ -22,7 +22,7 @@ from transformers import DynamicCache
 from transformers.cache_utils import DynamicLayer
 
 from bluevla.models.decoders import Generation, TextStream
-from bluevla.models.prefill import queries_after
+from bluevla.models.prefill import prompt_cache, queries_after
 from bluevla.models.types import OnToken
 
 
@@ -132,8 +132,7 @@ class DecodeBatch:
         """A frame whose gate chose language joins; its first token (from the prefill's hidden state) is chosen
         here. A frame done at once (EOS first, or a budget of one token) gets its action now and never joins."""
         model = self.model
-        cache = run.prefill.cache
-        cache.crop(-model.cfg.num_queries)  # keep the prompt's keys/values, drop the queries'
+        cache = prompt_cache(model, run.prefill)  # the prompt's keys/values, the queries' dropped
         stream = TextStream(model.tokenizer, model.eos_token_id, on_token)
         row = Row(run, stream, -1, cache.get_seq_length(), self.max_new_tokens, tag=tag)
         self._push(row, _greedy_rows(model, run.prefill.hidden[None])[0])

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from bluevla.models.prefill import Prefill, forward, queries_after
+from bluevla.models.prefill import Prefill, forward, prompt_cache, queries_after
 from bluevla.models.types import raise_if_cancelled
 
 
@@ -58,8 +58,7 @@ def generate_cached(
     cancelled: Callable[[], bool] | None = None,
 ) -> Generation:
     """Greedy text reusing the prefill's KV cache (cropped to the prompt), then the 30 queries after it."""
-    cache = prefill.cache
-    cache.crop(-model.cfg.num_queries)  # negative: drop the query positions, keep the prompt's keys/values
+    cache = prompt_cache(model, prefill)
     stream = TextStream(model.tokenizer, model.eos_token_id, on_token)
     times: list[float] = []
     token = _greedy(model, prefill.hidden)  # the last prompt position predicts the first token

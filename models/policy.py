@@ -160,7 +160,7 @@ class Policy:
             try:
                 raise_if_cancelled(cancelled[i])
                 embeds = prompt_embeddings(self.model, inputs[i].ids, image_tokens[i], inputs[i].target_points)
-                prefill = self._prefill(embeds)
+                prefill = self._prefill(embeds, queries=frames[i].mode != "language")
                 hidden = prefill.hidden.float().cpu().numpy().copy()  # (d,)
                 clock.lap("prefill")
                 frame = frames[i]
@@ -226,8 +226,9 @@ class Policy:
         image_tokens = self.model.image_features(inputs.pixels)  # (n_tiles · 256, d)
         return prompt_embeddings(self.model, inputs.ids, image_tokens, inputs.target_points)
 
-    def _prefill(self, embeds: torch.Tensor) -> Prefill:
-        return fused_prefill(self.model, embeds)
+    def _prefill(self, embeds: torch.Tensor, *, queries: bool) -> Prefill:
+        """`queries=False`: the frame takes language whatever the gate says, so its direct action is never used."""
+        return fused_prefill(self.model, embeds, queries=queries)
 
     def _generate(self, prefill: Prefill, *, on_token: OnToken | None,
                   cancelled: Callable[[], bool] | None) -> Generation:

@@ -18,8 +18,8 @@ class Prefill:
     """What one prefill leaves behind for the decoders."""
 
     hidden: torch.Tensor  # (d,) final (post-norm) hidden state at the last prompt token
-    query_hidden: torch.Tensor | None  # (30, d) outputs at the action queries (fused only)
-    cache: DynamicCache | None  # KV cache over [prompt ; queries] (fused only)
+    query_hidden: torch.Tensor | None  # (30, d) outputs at the action queries (fused, unless a text must come first)
+    cache: DynamicCache | None  # KV cache over [prompt ; queries] (fused only; the prompt alone without queries)
     prompt_embeds: torch.Tensor  # (T, d)
 
 
@@ -29,12 +29,26 @@ def forward(model, embeds: torch.Tensor, cache: DynamicCache | None = None) -> t
     return out.last_hidden_state[0]
 
 
-def fused_prefill(model, prompt_embeds: torch.Tensor) -> Prefill:
+def fused_prefill(model, prompt_embeds: torch.Tensor, *, queries: bool = True) -> Prefill:
+    """One pass over [prompt ; 30 action queries] that keeps the KV cache: the gate's hidden state and the direct
+    action at once. `queries=False` (a frame that will take language whatever the gate says) leaves the queries
+    out: they would be cropped from the cache unused, and the action comes after the text."""
     n_prompt = prompt_embeds.shape[0]
     cache = DynamicCache(config=model.language_model.config)
+    if not queries:
+        h = forward(model, prompt_embeds, cache)  # (T, d)
+        return Prefill(hidden=h[-1], query_hidden=None, cache=cache, prompt_embeds=prompt_embeds)
     x = torch.cat([prompt_embeds, model.action_queries.to(prompt_embeds.dtype)])  # (T + 30, d)
     h = forward(model, x, cache)  # (T + 30, d)
     return Prefill(hidden=h[n_prompt - 1], query_hidden=h[n_prompt:], cache=cache, prompt_embeds=prompt_embeds)
+
+
+def prompt_cache(model, prefill: Prefill) -> DynamicCache:
+    """The prefill's KV cache cut back to the prompt (the queries' positions dropped, if it has them): where the
+    text starts. In place: call it once per prefill."""
+    if prefill.query_hidden is not None:
+        prefill.cache.crop(-model.cfg.num_queries)  # negative: drop the last positions, keep the prompt's
+    return prefill.cache
 
 
 def reference_prefill(model, prompt_embeds: torch.Tensor) -> Prefill:

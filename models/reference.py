@@ -21,8 +21,8 @@ from bluevla.models.types import OnToken
 class ReferencePolicy(Policy):
     strategy = "reference"
 
-    def _prefill(self, embeds: torch.Tensor) -> Prefill:
-        return reference_prefill(self.model, embeds)
+    def _prefill(self, embeds: torch.Tensor, *, queries: bool) -> Prefill:
+        return reference_prefill(self.model, embeds)  # never has the queries: the action needs its own pass
 
     def _generate(self, prefill: Prefill, *, on_token: OnToken | None,
                   cancelled: Callable[[], bool] | None) -> Generation:

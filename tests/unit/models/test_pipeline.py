@@ -72,6 +72,19 @@ def test_cached_generation_matches_full_recompute(tiny_policy, embeds):
     assert torch.allclose(cached.query_hidden, reference.query_hidden, atol=1e-4)
 
 
+def test_a_language_frame_prefills_without_the_queries_and_decodes_the_same(tiny_policy, embeds):
+    model = tiny_policy.model
+    with torch.inference_mode():
+        bare = fused_prefill(model, embeds, queries=False)
+        fused = fused_prefill(model, embeds)
+        assert bare.query_hidden is None and bare.cache.get_seq_length() == embeds.shape[0]
+        assert torch.allclose(bare.hidden, fused.hidden, atol=1e-5)  # the gate sees the same state
+        a = generate_cached(model, bare, max_new_tokens=12)
+        b = generate_cached(model, fused, max_new_tokens=12)
+    assert a.token_ids == b.token_ids
+    assert torch.allclose(a.query_hidden, b.query_hidden, atol=1e-5)
+
+
 def test_generation_stops_at_eos(tiny_policy, embeds):
     model = tiny_policy.model
     with torch.inference_mode():
