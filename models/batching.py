@@ -110,6 +110,7 @@ class DecodeBatch:
     def __init__(self, model, *, max_new_tokens: int):
         self.model, self.max_new_tokens = model, max_new_tokens
         self.config = model.language_model.config
+        self.room = max_new_tokens + 1  # free positions a (re)built batch cache keeps: a step never copies it
         self.rows: list[Row] = []
         self._cache: DynamicCache | None = None  # per layer (B, kv_heads, L, head_dim), rows left-padded to L
         self._mask: torch.Tensor | None = None  # (B, L) long: 1 where a position is the row's own
@@ -119,10 +120,6 @@ class DecodeBatch:
 
     def __len__(self) -> int:
         return len(self.rows)
-
-    def _room(self) -> int:
-        """Free positions a (re)built batch cache keeps: enough for any row's whole text, so a step never copies."""
-        return self.max_new_tokens + 1
 
     def _tensors(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         return [la.keys for la in self._cache.layers], [la.values for la in self._cache.layers]
@@ -146,7 +143,7 @@ class DecodeBatch:
         token = torch.tensor([row.token], device=device)
         position = torch.tensor([[row.length]], device=device)
         if not self.rows:
-            self._cache, self._mask = _cache_of(self.config, keys, values, self._room()), own
+            self._cache, self._mask = _cache_of(self.config, keys, values, self.room), own
             self._tokens, self._positions = token, position
         else:
             width = max(self._mask.shape[1], row.length)
@@ -155,7 +152,7 @@ class DecodeBatch:
                 self.config,
                 [torch.cat([_pad_left(a, width), _pad_left(b, width)]) for a, b in zip(old_k, keys)],
                 [torch.cat([_pad_left(a, width), _pad_left(b, width)]) for a, b in zip(old_v, values)],
-                self._room(),
+                self.room,
             )
             self._mask = torch.cat([_pad_left(self._mask, width), _pad_left(own, width)])
             self._tokens, self._positions = torch.cat([self._tokens, token]), torch.cat([self._positions, position])
@@ -217,7 +214,7 @@ class DecodeBatch:
         index = torch.tensor(keep, device=self._mask.device)
         trim = width - max(r.length for r in self.rows)  # padding that every remaining row has
         self._cache = _cache_of(self.config, [k.index_select(0, index)[:, :, trim:] for k in keys],
-                                [v.index_select(0, index)[:, :, trim:] for v in values], self._room())
+                                [v.index_select(0, index)[:, :, trim:] for v in values], self.room)
         self._mask = self._mask.index_select(0, index)[:, trim:]
         self._tokens, self._positions = self._tokens.index_select(0, index), self._positions.index_select(0, index)
         return gone

@@ -42,6 +42,14 @@ class NoiseConfig:
     speed_frac: float = 0.2  # largest relative change of the executed speed waypoints
 
 
+def label_row(obs: dict, clean: dict, *, perturbed: bool) -> dict[str, Any]:
+    """One recorded decision: what the sim sent (frame, speed, target points) and the expert's clean answer."""
+    return {"image": obs["image"], "speed": float(obs["speed"]),
+            "target_points": np.asarray(obs["target_points"], np.float32),
+            "route": clean["route"], "speed_wps": clean["speed_wps"], "text": clean["text"],
+            "perturbed": perturbed, "frame": int(obs["frame"])}
+
+
 class PerturbedExpert:
     """Wraps the expert: `infer` records its clean reply and returns a perturbed copy to be executed."""
 
@@ -60,10 +68,7 @@ class PerturbedExpert:
             self._left = int(self.rng.integers(n.min_steps, n.max_steps + 1))
             self._lateral = float(self.rng.uniform(-n.lateral_m, n.lateral_m))
             self._speed = float(1.0 + self.rng.uniform(-n.speed_frac, n.speed_frac))
-        self.rows.append({"image": obs["image"], "speed": float(obs["speed"]),
-                          "target_points": np.asarray(obs["target_points"], np.float32),
-                          "route": clean["route"], "speed_wps": clean["speed_wps"], "text": clean["text"],
-                          "perturbed": self._left > 0, "frame": int(obs["frame"])})
+        self.rows.append(label_row(obs, clean, perturbed=self._left > 0))
         if self._left == 0:
             return clean
         self._left -= 1
@@ -72,17 +77,20 @@ class PerturbedExpert:
         return {**clean, "route": route, "speed_wps": clean["speed_wps"] * self._speed}
 
 
-class ModelDriven(PerturbedExpert):
+class ModelDriven:
     """DAgger: records the expert's clean reply as the label and returns the model's own direct-mode decision."""
 
     def __init__(self, expert: Any, policy: Any) -> None:
-        super().__init__(expert, NoiseConfig(start_prob=0.0), np.random.default_rng(0))
-        self.policy = policy
+        self.expert, self.policy = expert, policy
+        self.rows: list[dict[str, Any]] = []
+
+    def begin(self, env: Any, plan: Any) -> None:
+        self.expert.begin(env, plan)
 
     def infer(self, obs: dict) -> dict:
         from bluevla.models.types import Frame
 
-        super().infer(obs)  # the label (start_prob 0: never perturbed)
+        self.rows.append(label_row(obs, self.expert.infer(obs), perturbed=False))
         d = self.policy.infer(Frame(obs["image"], float(obs["speed"]), np.asarray(obs["target_points"], np.float32),
                                     mode="direct"))
         return {"route": d.route, "speed_wps": d.speed_wps, "text": "", "gate_prob": d.gate_prob,

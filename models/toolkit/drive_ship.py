@@ -44,9 +44,7 @@ def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path
                  progress: bool = True, init_dir: Path | None = None) -> dict[str, Any]:
     """Train on `data_dir`'s shards (one folder or several; held out: `val_dir`'s, or seeds >= c.val_seeds_from),
     ship into `out_dir`. `init_dir`: a backbone directory to go on from (a DAgger round) instead of fresh weights."""
-    init = load_backbone_dir(init_dir) if init_dir is not None else None
-    if init is not None:
-        init.float()
+    init = load_backbone_dir(init_dir) if init_dir is not None else None  # fp16 on disk, fp32 in memory
     data = make_dataset(load_shards(data_dir))
     if val_dir is not None:
         train_set, val = data, make_dataset(load_shards(val_dir))
