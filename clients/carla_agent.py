@@ -51,6 +51,7 @@ EARTH_RADIUS_M = 6378137.0  # CARLA's geo-projection radius (WGS84 equatorial)
 # SimLingo's sensor set (ids are ours; the leaderboard keys input_data by them).
 CAMERA_ID, IMU_ID, GNSS_ID, SPEED_ID = "rgb_front", "imu", "gps", "speed"
 SENSOR_HZ = 20.0
+IMU_GRAVITY = 9.81  # m/s², what CARLA's IMU adds to its z reading
 
 
 def simlingo_sensors() -> list[dict[str, Any]]:
@@ -74,6 +75,13 @@ def gnss_to_world(lat: float, lon: float, lat_ref: float = 0.0, lon_ref: float =
     mx = scale * math.radians(lon) * EARTH_RADIUS_M
     my = scale * EARTH_RADIUS_M * math.log(math.tan((90.0 + lat) * math.pi / 360.0))
     return np.array([mx - mx_ref, -(my - my_ref)])
+
+
+def imu_acceleration(imu: np.ndarray) -> list[float]:
+    """The IMU's accelerometer (sensor frame) without gravity: CARLA's IMU adds
+    g = 9.81 m/s² to the z axis (InertialMeasurementUnit.cpp), so a car at rest reads about (0, 0, 9.81). The
+    acceleration gate thresholds the L2 norm of this vector, so the axes' signs do not matter."""
+    return [float(imu[0]), float(imu[1]), float(imu[2]) - IMU_GRAVITY]
 
 
 def compass_to_yaw(compass: float) -> float:
@@ -169,7 +177,8 @@ class CarlaDriver:
             "route_id": self.route_id,
             "frame": self._frame,
             "ego": {"x": float(ego_xy[0]), "y": float(ego_xy[1]), "yaw": yaw, "speed": speed,
-                    "acceleration": float(imu[0]), "steer": self._last_steer},
+                    "acceleration": float(imu[0]), "acceleration_xyz": imu_acceleration(imu),
+                    "steer": self._last_steer},
         }
         if self.seed is not None:
             obs["seed"] = self.seed

@@ -19,7 +19,7 @@ import re
 import struct
 import zlib
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgpack
 import numpy as np
@@ -299,6 +299,9 @@ def _validate_target_points(value: Any) -> np.ndarray:
 # ---------------------------------------------------------------- observation
 
 
+_Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+
+
 class Ego(BaseModel):
     """The ego state as the client reports it: world metres, radians, m/s, m/s² (recorded, fed to kinematic gates)."""
 
@@ -308,7 +311,10 @@ class Ego(BaseModel):
     y: float = Field(0.0, allow_inf_nan=False, strict=True)
     yaw: float = Field(0.0, allow_inf_nan=False, strict=True)
     speed: float = Field(0.0, allow_inf_nan=False, strict=True)
-    acceleration: float = Field(0.0, allow_inf_nan=False, strict=True)
+    acceleration: float = Field(0.0, allow_inf_nan=False, strict=True)  # signed, along the heading
+    # the 3-D acceleration (ego frame: x forward, y left, z up; gravity excluded), when the client has it: the
+    # acceleration gate thresholds its L2 norm, as BLUE's baseline does; without it, |acceleration|
+    acceleration_xyz: tuple[_Finite, _Finite, _Finite] | None = None
     steer: float = Field(0.0, allow_inf_nan=False, ge=-1.0, le=1.0, strict=True)
 
 

@@ -37,7 +37,8 @@ META_COLUMNS: dict[str, tuple[pa.DataType, Any]] = {
     "y": (pa.float64(), float("nan")),
     "yaw": (pa.float64(), float("nan")),  # radians
     "speed": (pa.float64(), float("nan")),  # m/s
-    "acceleration": (pa.float64(), float("nan")),  # m/s²
+    "acceleration": (pa.float64(), float("nan")),  # m/s², signed, along the heading
+    "acceleration_l2": (pa.float64(), float("nan")),  # m/s², L2 norm of the 3-D acceleration (|acceleration| without)
     "steer": (pa.float64(), float("nan")),  # last applied steering command, [-1, 1]
     "mode": (pa.string(), ""),  # mode asked for: gate | language | direct
     "gate_prob": (pa.float64(), float("nan")),  # the gate's p for this frame

@@ -7,10 +7,11 @@ score p in [0, 1] and the frame takes the language branch iff p >= `gate.thresho
 - `always` / `never`: p = 1 / p = 0 (threshold 0.5): language on every frame / on none.
 - `random`: p ~ Uniform[0, 1) from a seeded generator with threshold 1 − rate, so a frame takes language with
   probability `rate` (default 0.214, BLUE's activation ratio on Bench2Drive); `serve --threshold t` means rate 1 − t.
-- `speed`, `acceleration`, `steering`: a kinematic feature f of the frame (ego speed in m/s, |acceleration|
-  in m/s², |steer| in [0, 1]) against `feature_threshold` in the feature's own units. p = sigmoid((f − f₀)/scale)
-  with threshold 0.5, so p ≥ 0.5 exactly when f ≥ f₀ (or f ≤ f₀ with `below=True`) and p stays a probability
-  for the gate-probability histogram. Missing ego fields count as 0 (the EgoState defaults).
+- `speed`, `acceleration`, `steering`: a kinematic feature f of the frame (ego speed in m/s; the L2 norm of the
+  3-D acceleration in m/s², as BLUE's acceleration baseline, from `ego.acceleration_xyz`, or |acceleration| when a
+  client sends only the scalar; |steer| in [0, 1]) against `feature_threshold` in the feature's own units.
+  p = sigmoid((f − f₀)/scale) with threshold 0.5, so p ≥ 0.5 exactly when f ≥ f₀ (or f ≤ f₀ with `below=True`)
+  and p stays a probability for the gate-probability histogram. Missing ego fields count as 0 (the EgoState defaults).
   `serve --gate-kind speed --threshold 6.5` means language when the ego speed is at least 6.5 m/s.
   `bluevla gate calibrate --score speed` finds f₀ for a target activation ratio from recorded features.
 """
@@ -36,18 +37,28 @@ KINEMATIC_DEFAULTS: dict[str, dict[str, float]] = {
     "steering": {"feature_threshold": 0.1, "scale": 0.05},  # |steer| command
 }
 DEFAULT_RANDOM_RATE = 0.214
-FEATURE_UNITS = {"speed": "m/s", "acceleration": "m/s² (magnitude)", "steering": "|steer|"}
+FEATURE_UNITS = {"speed": "m/s", "acceleration": "m/s² (L2 norm)", "steering": "|steer|"}
 
 
 def kinematic_feature(kind: str, *, speed: Any, acceleration: Any, steer: Any) -> np.ndarray:
     """The feature a kinematic gate thresholds, vectorised (also used by calibration on recorded columns)."""
     if kind == "speed":
         return np.asarray(speed, dtype=np.float64)
-    if kind == "acceleration":
+    if kind == "acceleration":  # a magnitude: the L2 norm when given (acceleration_magnitude), else |a|
         return np.abs(np.asarray(acceleration, dtype=np.float64))
     if kind == "steering":
         return np.abs(np.asarray(steer, dtype=np.float64))
     raise ValueError(f"unknown kinematic feature {kind!r}; known: {list(KINEMATIC_KINDS)}")
+
+
+def acceleration_magnitude(columns: dict[str, np.ndarray]) -> np.ndarray:
+    """Recorded frames' acceleration as the gate sees it: `acceleration_l2` where recorded, else |acceleration|
+    (recordings made before the 3-D acceleration existed, or clients that send only the scalar)."""
+    scalar = np.abs(np.asarray(columns["acceleration"], dtype=np.float64))
+    if "acceleration_l2" not in columns:
+        return scalar
+    l2 = np.asarray(columns["acceleration_l2"], dtype=np.float64)
+    return np.where(np.isfinite(l2), l2, scalar)
 
 
 @dataclass
@@ -114,7 +125,7 @@ class KinematicGate:
     def feature(self, ctx: GateContext) -> float:
         ego = ctx.ego
         speed = ego.speed if ego is not None else ctx.speed
-        acceleration = ego.acceleration if ego is not None else 0.0
+        acceleration = ego.acceleration_norm if ego is not None else 0.0
         steer = ego.steer if ego is not None else 0.0
         return float(kinematic_feature(self.kind, speed=speed, acceleration=acceleration, steer=steer))
 
@@ -179,6 +190,7 @@ __all__ = [
     "ConstantGate",
     "KinematicGate",
     "RandomGate",
+    "acceleration_magnitude",
     "kinematic_feature",
     "make_baseline_gate",
 ]

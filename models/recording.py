@@ -28,7 +28,8 @@ def recording_row(frame: Frame, decision: Decision) -> dict[str, Any]:
         "branch": decision.branch, "request_id": tags.request_id, "time": time.time(),
     }
     if ego is not None:
-        meta.update(x=ego.x, y=ego.y, yaw=ego.yaw, acceleration=ego.acceleration, steer=ego.steer)
+        meta.update(x=ego.x, y=ego.y, yaw=ego.yaw, acceleration=ego.acceleration, steer=ego.steer,
+                    acceleration_l2=ego.acceleration_norm)
     return {k: v for k, v in meta.items() if v is not None}
 
 

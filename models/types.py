@@ -30,8 +30,17 @@ class EgoState:
     y: float = 0.0
     yaw: float = 0.0  # radians
     speed: float = 0.0  # m/s
-    acceleration: float = 0.0  # m/s²
+    acceleration: float = 0.0  # m/s², signed, along the heading
     steer: float = 0.0  # last applied steering command, [-1, 1]
+    acceleration_xyz: tuple[float, float, float] | None = None  # m/s², ego frame (x fwd, y left, z up), no gravity
+
+    @property
+    def acceleration_norm(self) -> float:
+        """What the acceleration gate thresholds: the L2 norm of the 3-D acceleration (BLUE's baseline), or
+        |acceleration| when the client sent only the scalar."""
+        if self.acceleration_xyz is not None:
+            return math.sqrt(sum(a * a for a in self.acceleration_xyz))
+        return abs(self.acceleration)
 
 
 @dataclass(frozen=True)

@@ -127,7 +127,7 @@ def to_frame(obs: Observation, request_id: str) -> Frame:
     model's own checks ever be stricter, the frame is still the client's mistake (422 naming the field), not a 500."""
     e = obs.ego
     ego = None if e is None else EgoState(x=e.x, y=e.y, yaw=e.yaw, speed=e.speed, acceleration=e.acceleration,
-                                          steer=e.steer)
+                                          steer=e.steer, acceleration_xyz=e.acceleration_xyz)
     tags = FrameTags(request_id=request_id, route_id=obs.route_id, seed=obs.seed, frame=obs.frame, record=obs.record)
     try:
         return Frame(obs.image, obs.speed, obs.target_points, mode=obs.mode, ego=ego, tags=tags)

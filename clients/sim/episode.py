@@ -14,6 +14,7 @@ Control mapping (SimLingo's controller speaks CARLA's `VehicleControl`):
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -161,7 +162,7 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
     ticks_per_decision = SIMULATION_HZ // POLICY_HZ  # env_config makes one env.step one tick
     tick_dt = 1.0 / SIMULATION_HZ
     out = EpisodeOutput(result=None)  # type: ignore[arg-type]
-    accel, steer, frame, tick = 0.0, 0.0, 0, 0
+    accel, lateral, steer, frame, tick = 0.0, 0.0, 0.0, 0, 0
     while monitor.status is None:
         # -- decision: ask the model on this tick's frame, hold its prediction in world coordinates
         if max_steps is not None and frame >= max_steps:
@@ -175,7 +176,7 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         obs = {"image": image if render else None, "speed": speed, "target_points": tps, "mode": mode,
                "route_id": route_id, "frame": frame, "seed": seed, "record": True if record else None,
                "ego": {"x": float(xy[0]), "y": float(xy[1]), "yaw": heading, "speed": speed,
-                       "acceleration": accel, "steer": steer}}
+                       "acceleration": accel, "acceleration_xyz": [accel, lateral, 0.0], "steer": steer}}
         t0 = time.perf_counter()
         try:
             reply = infer(obs)
@@ -204,7 +205,11 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
                                collided_with=collision_party(u) if u.vehicle.crashed else None)
             if monitor.update(sample) is not None:
                 break
-        accel = (max(float(u.vehicle.speed), 0.0) - speed) / (tick * tick_dt - frame * ticks_per_decision * tick_dt)
+        elapsed = tick * tick_dt - frame * ticks_per_decision * tick_dt
+        v_end = max(float(u.vehicle.speed), 0.0)
+        accel = (v_end - speed) / elapsed
+        yaw_rate = math.remainder(float(u.vehicle.heading) - heading, math.tau) / elapsed
+        lateral = 0.5 * (speed + v_end) * yaw_rate  # centripetal, m/s², left positive
         steer = float(first.steer)
         log = StepLog(frame, tick * tick_dt, float(xy[0]), float(xy[1]), heading, speed, accel, steer,
                       float(first.throttle), bool(first.brake), tps.round(3).tolist(),

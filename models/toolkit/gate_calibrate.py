@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from bluevla.models.features import load_hidden_states, read_features
-from bluevla.models.gate_baselines import KINEMATIC_KINDS, kinematic_feature
+from bluevla.models.gate_baselines import KINEMATIC_KINDS, acceleration_magnitude, kinematic_feature
 
 SCORES = ("gate_prob", *KINEMATIC_KINDS)
 
@@ -111,7 +111,7 @@ def load_scores(path: str | Path, *, score: str = "gate_prob", gate: str | Path 
     columns = read_features(path).columns
     if score == "gate_prob":
         return columns["gate_prob"]
-    return kinematic_feature(score, speed=columns["speed"], acceleration=columns["acceleration"],
+    return kinematic_feature(score, speed=columns["speed"], acceleration=acceleration_magnitude(columns),
                              steer=columns["steer"])
 
 

@@ -32,7 +32,7 @@ from bluevla.models.toolkit.loop_runs import Episode, ServeProcess, drive, is_co
 MIN_SEED = 1000  # the drive backbone's training data (train-backbone collect) uses seeds below
 MODES = ("language", "direct")
 STATE = "loop.json"
-RULES = {"speed": "speed ≥ {t:.3g} m/s", "acceleration": "|accel| ≥ {t:.3g} m/s²", "steering": "|steer| ≥ {t:.3g}"}
+RULES = {"speed": "speed ≥ {t:.3g} m/s", "acceleration": "‖accel‖ ≥ {t:.3g} m/s²", "steering": "|steer| ≥ {t:.3g}"}
 
 
 @dataclass(frozen=True)

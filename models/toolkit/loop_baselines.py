@@ -23,7 +23,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from bluevla.models.gate_baselines import KINEMATIC_KINDS, kinematic_feature
+from bluevla.models.gate_baselines import KINEMATIC_KINDS, acceleration_magnitude, kinematic_feature
 from bluevla.models.toolkit.gate_calibrate import activation_ratio, threshold_for_ratio
 from bluevla.models.toolkit.loop_runs import EpisodeStats
 
@@ -34,7 +34,7 @@ def sweep_thresholds(columns: dict[str, np.ndarray], ratios: tuple[float, ...]) 
     """kind → [{"threshold", "target_ratio", "ratio"}] on the recorded frames' features (module docstring)."""
     sweep: dict[str, list[dict[str, float]]] = {}
     for kind in KINEMATIC_KINDS:
-        values = kinematic_feature(kind, speed=columns["speed"], acceleration=columns["acceleration"],
+        values = kinematic_feature(kind, speed=columns["speed"], acceleration=acceleration_magnitude(columns),
                                    steer=columns["steer"])
         values = values[np.isfinite(values)]
         chosen: list[dict[str, float]] = []

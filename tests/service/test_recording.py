@@ -12,7 +12,8 @@ from bluevla.service.settings import Settings
 
 from serve_support import MSGPACK, msgpack_body, wait_ready
 
-EGO = {"x": 12.5, "y": -3.0, "yaw": 0.25, "speed": 4.0, "acceleration": -0.5, "steer": 0.1}
+EGO = {"x": 12.5, "y": -3.0, "yaw": 0.25, "speed": 4.0, "acceleration": -0.5, "steer": 0.1,
+       "acceleration_xyz": [-0.5, 1.2, 0.0]}
 
 
 def _serve(settings, policy, bodies):
@@ -39,6 +40,7 @@ def test_every_served_frame_is_recorded_with_its_metadata(tmp_path, tiny_policy,
     assert list(cols["request_id"]) == [r["request_id"] for r in replies]
     np.testing.assert_allclose(cols["gate_prob"], [r["gate_prob"] for r in replies], atol=1e-6)
     assert (cols["x"][0], cols["yaw"][1], cols["acceleration"][0], cols["steer"][1]) == (12.5, 0.25, -0.5, 0.1)
+    np.testing.assert_allclose(cols["acceleration_l2"][:2], 1.3)  # the 3-D acceleration's norm, as the gate sees
     assert cols["speed"][2] == 4.0 and np.isnan(cols["x"][2])  # no ego: the observation's speed, no pose
     np.testing.assert_allclose(table.hidden[0], table.hidden[1], atol=1e-5)  # same frame, same prefill
 

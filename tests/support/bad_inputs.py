@@ -224,6 +224,10 @@ def http_cases(image: np.ndarray, limit_bytes: int) -> list[HttpCase]:
         json_case("ego steer out of range", js(ego={"steer": 2.0}), 422, "invalid_field", "ego.steer"),
         json_case("ego yaw nan", js(ego={"yaw": float("nan")}), 422, "invalid_field", "ego.yaw"),
         json_case("ego x as a bool", js(ego={"x": False}), 422, "invalid_field", "ego.x"),
+        json_case("ego acceleration_xyz of two numbers", js(ego={"acceleration_xyz": [1.0, 2.0]}), 422,
+                  "missing_field", "ego.acceleration_xyz.2"),
+        json_case("ego acceleration_xyz with a string", js(ego={"acceleration_xyz": [1.0, "2", 0.0]}), 422,
+                  "invalid_field", "ego.acceleration_xyz.1"),
         json_case("stream with a bad speed", js(speed="fast"), 422, "invalid_field", "speed",
                   path="/v1/act?stream=true"),
         # ---- msgpack framing

@@ -105,6 +105,8 @@ def test_straight_route_north_drives_straight():
     assert tuple(obs["image"][0, 0]) == (30, 20, 10)  # BGRA → RGB
     assert obs["mode"] == "direct" and obs["route_id"] == "r1" and obs["frame"] == 0
     assert obs["speed"] == 2.0 and obs["ego"]["acceleration"] == pytest.approx(0.5)
+    # the accelerometer's z reads gravity (9.8 here, as a car at rest): the 3-D acceleration leaves it out
+    assert obs["ego"]["acceleration_xyz"] == pytest.approx([0.5, 0.0, -0.01])
     # the first point (at the ego) is reached and popped: targets 10 m and 20 m straight ahead
     assert np.allclose(step.target_points, [[10.0, 0.0], [20.0, 0.0]], atol=1e-2)
     assert abs(step.control.steer) < 1e-3 and step.control.throttle > 0 and not step.control.brake

@@ -65,6 +65,24 @@ def test_kinematic_gates_threshold_their_feature(kind, field, value_under, value
     assert str(threshold) in gate.info().source["rule"]
 
 
+def test_acceleration_gate_thresholds_the_l2_norm_of_the_3d_acceleration():
+    gate = make_baseline_gate("acceleration", threshold=2.0)
+    # neither component reaches 2 m/s² alone; their norm does (1.5² + 1.5² → 2.12): a braking turn
+    assert decide(gate, GateContext(speed=0.0, ego=EgoState(acceleration=-1.5, acceleration_xyz=(-1.5, 1.5, 0.0))))
+    assert not decide(gate, GateContext(speed=0.0, ego=EgoState(acceleration=-1.5)))  # scalar only: |a| = 1.5
+    # the vector wins over the scalar when both are given
+    assert not decide(gate, GateContext(speed=0.0, ego=EgoState(acceleration=-3.0, acceleration_xyz=(0.5, 0, 1))))
+    assert EgoState(acceleration_xyz=(3.0, 0.0, 4.0)).acceleration_norm == pytest.approx(5.0)
+
+
+def test_recorded_acceleration_magnitude_prefers_the_norm_where_recorded():
+    from bluevla.models.gate_baselines import acceleration_magnitude
+
+    cols = {"acceleration": np.array([-2.0, 1.0, -0.5]), "acceleration_l2": np.array([2.5, np.nan, 0.7])}
+    assert acceleration_magnitude(cols).tolist() == [2.5, 1.0, 0.7]
+    assert acceleration_magnitude({"acceleration": np.array([-2.0])}).tolist() == [2.0]  # an older recording
+
+
 def test_speed_gate_uses_frame_speed_without_ego():
     gate = make_baseline_gate("speed", threshold=5.0)
     assert decide(gate, GateContext(speed=6.0)) and not decide(gate, GateContext(speed=4.0))

@@ -84,9 +84,16 @@ def _target_follower(speed):
 
 def test_a_target_point_follower_completes_the_left_turn():
     scenario, env = _env("intersection", 0, initial_vehicle_count=0, spawn_probability=0.0)
+    sent: list[dict] = []
+    follower = _target_follower(7.0)
+
+    def infer(obs):
+        sent.append(obs["ego"])
+        return follower(obs)
+
     try:
         out = run_episode(env, scenario, 0, seed=0, mode="direct", route_id=route_id("intersection", 0),
-                          infer=_target_follower(7.0), camera_hw=CAMERA, max_steps=150)
+                          infer=infer, camera_hw=CAMERA, max_steps=150)
         heading = float(env.unwrapped.vehicle.heading)
     finally:
         env.close()
@@ -95,6 +102,11 @@ def test_a_target_point_follower_completes_the_left_turn():
     assert record["scores"]["score_route"] == 100.0
     assert record["scenario_name"] == "NonSignalizedJunctionLeftTurn_0"
     assert abs(abs(heading) - np.pi) < 0.3  # came in heading up the frame (-90°), leaves towards -x: a left turn
+    # the 3-D acceleration: its first axis is the scalar; in the turn the centripetal axis reaches v²/R (~1-3 m/s²
+    # at 7 m/s), on the straight approach it stays near 0
+    assert all(e["acceleration_xyz"][0] == e["acceleration"] and e["acceleration_xyz"][2] == 0.0 for e in sent)
+    assert max(abs(e["acceleration_xyz"][1]) for e in sent) > 1.0
+    assert abs(sent[3]["acceleration_xyz"][1]) < 0.3
     assert len(out.steps) == record["meta"]["steps"] and out.steps[0].frame == 0
     # the whole agent step (render, request, 3 physics ticks) takes longer than the request within it
     assert all(0 < s.client_ms < s.loop_ms for s in out.steps)
