@@ -241,26 +241,37 @@ def _ratio(stats: list[Any]) -> float:
     return sum(s.language_frames for s in stats) / frames if frames else 0.0
 
 
-def complexity_scores(cfg: LoopConfig) -> dict[str, dict[tuple[str, int], int]]:
-    """Complexity score of every collection and evaluation episode (cached in OUT/complexity.json)."""
+def complexity_scores(cfg: LoopConfig) -> dict[str, Any]:
+    """The composite complexity score of every collection and evaluation episode, standardised over the collection
+    episodes (`loop_baselines`); the parts are cached in OUT/complexity.json."""
     from bluevla.clients.sim.results import write_json
     from bluevla.clients.sim.scenarios import route_id
-    from bluevla.models.toolkit.loop_baselines import COMPLEXITY_RADIUS_M, complexity_score
+    from bluevla.models.toolkit.loop_baselines import (
+        COMPLEXITY_PARTS,
+        COMPLEXITY_RADIUS_M,
+        ComplexityParts,
+        complexity_parts,
+        composite_scores,
+    )
 
     path = Path(cfg.out) / "complexity.json"
-    cached = json.loads(path.read_text())["scores"] if path.is_file() else {}
-    scores: dict[str, dict[tuple[str, int], int]] = {}
+    cached = json.loads(path.read_text()).get("parts", {}) if path.is_file() else {}  # an older file: recomputed
+    parts: dict[tuple[str, int], ComplexityParts] = {}
+    phases: dict[str, list[tuple[str, int]]] = {}
     for phase, seeds in (("collection", cfg.collection_seeds), ("evaluation", cfg.evaluation_seeds)):
-        scores[phase] = {}
+        phases[phase] = []
         for e in episodes_of(cfg, phase, ("",), seeds):
             rid = route_id(e.scenario, e.route)
             key = f"{rid}|{e.seed}"
             if key not in cached:
-                cached[key] = complexity_score(e.scenario, e.route, e.seed)
-            scores[phase][(rid, e.seed)] = cached[key]
-    write_json(path, {"score": f"other vehicles within {COMPLEXITY_RADIUS_M:g} m of the ego at the route's start",
-                      "scores": cached})
-    return scores
+                cached[key] = asdict(complexity_parts(e.scenario, e.route, e.seed))
+            parts[(rid, e.seed)] = ComplexityParts(**cached[key])
+            phases[phase].append((rid, e.seed))
+    scores = composite_scores(parts, phases["collection"])
+    write_json(path, {"score": "sum of the parts' z-scores over the collection episodes",
+                      "parts_names": list(COMPLEXITY_PARTS), "radius_m": COMPLEXITY_RADIUS_M, "parts": cached,
+                      "scores": {f"{rid}|{seed}": v for (rid, seed), v in scores.items()}})
+    return {phase: {k: scores[k] for k in keys} for phase, keys in phases.items()}
 
 
 def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], sweep: dict[str, list[dict]],
@@ -319,10 +330,11 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
     target = learned_ratio if learned_ratio is not None else DEFAULT_RANDOM_RATE
     c_threshold = complexity_threshold(list(scores["collection"].values()), target)
     composed = complexity_episodes(language, direct, scores["evaluation"], c_threshold)
-    complexity = row(f"complexity ≥ {c_threshold}", "complexity", composed, threshold=c_threshold, composed=True,
-                     note=f"other vehicles within {COMPLEXITY_RADIUS_M:g} m of the ego at the start; threshold "
-                          f"aimed at {target:.3f} of the collection's episodes ({why}); composed from the always-mode "
-                          "runs")
+    complexity = row(f"complexity ≥ {c_threshold:.2f}", "complexity", composed, threshold=c_threshold,
+                     composed=True,
+                     note=f"composite of sub-scenarios, weather, traffic within {COMPLEXITY_RADIUS_M:g} m and "
+                          f"opposing traffic at the start (z-scores summed); threshold aimed at {target:.3f} of the "
+                          f"collection's episodes ({why}); composed from the always-mode runs")
     oracle_runs, chosen = oracle_episodes(language, direct)
     oracle = row("route oracle", "oracle", oracle_runs, composed=True,
                  note=f"language on {sum(m == 'language' for m in chosen.values())} of {len(chosen)} routes; "

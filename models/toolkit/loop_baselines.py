@@ -4,11 +4,16 @@ the route-level oracle.
 - Kinematic sweep: for each of speed, |acceleration| and |steer| (`bluevla.models.gate_baselines`), the thresholds
   that give the wanted activation ratios (`--sweep-ratios`) on the collection's recorded frames (both modes), by
   `gate_calibrate.threshold_for_ratio`; a threshold met twice is served once.
-- Complexity gate (route level, decided before driving): the score of an episode is the number of other
-  vehicles within `COMPLEXITY_RADIUS_M` of the ego when the route starts (highway-env's reset with the
-  episode's seed: the traffic density the ego starts in); an episode scoring at least the threshold gets language
-  on every frame, the others none. The threshold is calibrated on the collection episodes' scores to the learned
-  gate's closed-loop language ratio (BLUE's 0.214 when there is no learned gate). Such an episode is exactly a
+- Complexity gate (route level, decided before driving), the paper's composite of four parts per episode
+  (`ComplexityParts`, read from highway-env's reset with the episode's seed, before the first frame):
+  sub-scenarios (the merges and junctions the route passes, where another road joins it, plus its lane
+  changes), weather severity (highway-env has no weather: 0, so it never separates episodes), traffic density
+  (other vehicles within `COMPLEXITY_RADIUS_M` of the ego) and opposing interactions (those of them on a road the
+  route does not use: crossing, merging or oncoming traffic). The score is the sum of the parts standardised over
+  the collection episodes (each part's z-score; a part constant there adds 0), so no part's unit dominates. An
+  episode scoring at least the threshold gets language on every frame, the others none. The threshold is
+  calibrated on the collection episodes' scores to the learned gate's closed-loop language ratio (BLUE's 0.214
+  when there is no learned gate). Such an episode is exactly a
   language- or direct-mode run of its route and seed, so its outcome is taken from the evaluation's
   always-language / always-direct runs: no extra driving.
 - Route-level oracle: per route, the mode with the better outcome over the evaluation seeds (success rate, then
@@ -18,8 +23,9 @@ the route-level oracle.
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -47,8 +53,35 @@ def sweep_thresholds(columns: dict[str, np.ndarray], ratios: tuple[float, ...]) 
     return sweep
 
 
-def complexity_score(scenario_name: str, route: int, seed: int) -> int:
-    """Other vehicles within COMPLEXITY_RADIUS_M of the ego after the episode's reset (no rendering)."""
+@dataclass(frozen=True)
+class ComplexityParts:
+    """The four parts of a route's complexity (module docstring), each in its own unit."""
+
+    sub_scenarios: float  # merges/junctions passed + lane changes
+    weather: float  # severity in [0, 1]; highway-env has none
+    density: float  # other vehicles within COMPLEXITY_RADIUS_M at the start
+    opposing: float  # of those, on roads the route does not use
+
+
+COMPLEXITY_PARTS: tuple[str, ...] = tuple(f.name for f in fields(ComplexityParts))
+
+
+def route_events(network: Any, route: Any, step_m: float = 5.0) -> int:
+    """Merges and junctions on the route (an edge of it ending at a node that more than one road enters) plus its
+    lane changes (the closest lane's id changing within one road along the route's points)."""
+    incoming: dict[str, int] = defaultdict(int)
+    for ends in network.graph.values():
+        for end in ends:
+            incoming[end] += 1
+    joins = sum(1 for _, end in route.edges if incoming[end] > 1)
+    stride = max(int(round(step_m / max(float(np.mean(np.diff(route.stations))), 1e-6))), 1)
+    lanes = [network.get_closest_lane_index(np.asarray(p, dtype=np.float64)) for p in route.points[::stride]]
+    changes = sum(1 for a, b in zip(lanes, lanes[1:]) if a[:2] == b[:2] and a[2] != b[2])
+    return joins + changes
+
+
+def complexity_parts(scenario_name: str, route: int, seed: int) -> ComplexityParts:
+    """The parts of one episode, from highway-env's reset with its seed (no rendering)."""
     from bluevla.clients.sim.runner import CAMERA_HW
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, reset_seed
 
@@ -57,24 +90,38 @@ def complexity_score(scenario_name: str, route: int, seed: int) -> int:
     try:
         env.reset(seed=reset_seed(seed, route))
         u = env.unwrapped
+        plan = scenario.plan(u, route)
         ego = u.vehicle
-        return sum(1 for v in u.road.vehicles
-                   if v is not ego and float(np.linalg.norm(v.position - ego.position)) <= COMPLEXITY_RADIUS_M)
+        near = [v for v in u.road.vehicles
+                if v is not ego and float(np.linalg.norm(v.position - ego.position)) <= COMPLEXITY_RADIUS_M]
+        opposing = sum(1 for v in near if tuple(v.lane_index[:2]) not in plan.route.edges)
+        return ComplexityParts(sub_scenarios=float(route_events(u.road.network, plan.route)), weather=0.0,
+                               density=float(len(near)), opposing=float(opposing))
     finally:
         env.close()
 
 
-def complexity_threshold(scores: list[int], target_ratio: float) -> int:
-    """The whole-number score threshold whose share of episodes at or above it is nearest `target_ratio` (scores
-    are counts, so rounding the calibrated threshold up changes no decision)."""
-    return math.ceil(threshold_for_ratio(np.asarray(scores, dtype=np.float64), target_ratio))
+def composite_scores(parts: dict[Any, ComplexityParts], reference: list[Any]) -> dict[Any, float]:
+    """key → the sum of its parts' z-scores, each part standardised by its mean and (population) std over the
+    `reference` keys (the collection episodes); a part with std 0 there contributes 0."""
+    ref = np.array([[getattr(parts[k], name) for name in COMPLEXITY_PARTS] for k in reference], dtype=np.float64)
+    mean = ref.mean(axis=0) if len(ref) else np.zeros(len(COMPLEXITY_PARTS))
+    std = ref.std(axis=0) if len(ref) else np.zeros(len(COMPLEXITY_PARTS))
+    scale = np.where(std > 0, std, np.inf)
+    return {k: float(np.sum((np.array([getattr(p, n) for n in COMPLEXITY_PARTS]) - mean) / scale))
+            for k, p in parts.items()}
+
+
+def complexity_threshold(scores: list[float], target_ratio: float) -> float:
+    """The score threshold whose share of episodes at or above it is nearest `target_ratio`."""
+    return float(threshold_for_ratio(np.asarray(scores, dtype=np.float64), target_ratio))
 
 
 def _key(stats: EpisodeStats) -> tuple[str, int]:
     return stats.route_id, stats.seed
 
 
-def complexity_episodes(language: list[EpisodeStats], direct: list[EpisodeStats], scores: dict[tuple[str, int], int],
+def complexity_episodes(language: list[EpisodeStats], direct: list[EpisodeStats], scores: dict[tuple[str, int], float],
                         threshold: float) -> list[EpisodeStats]:
     """Per (route, seed): the language run when its score >= threshold, else the direct run."""
     lang = {_key(s): s for s in language}
@@ -103,5 +150,6 @@ def oracle_episodes(language: list[EpisodeStats], direct: list[EpisodeStats]) ->
     return episodes, chosen
 
 
-__all__ = ["COMPLEXITY_RADIUS_M", "complexity_episodes", "complexity_score", "complexity_threshold",
+__all__ = ["COMPLEXITY_PARTS", "COMPLEXITY_RADIUS_M", "ComplexityParts", "complexity_episodes", "complexity_parts",
+           "complexity_threshold", "composite_scores", "route_events",
            "oracle_episodes", "sweep_thresholds"]

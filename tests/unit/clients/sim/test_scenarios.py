@@ -67,3 +67,15 @@ def test_exit_route_changes_one_lane_at_a_time_spread_from_the_start_to_the_ramp
 def test_exit_traffic_sees_vehicles_across_edge_joins():
     _, u = _exit_plan()
     assert u.road.neighbour_vehicles_connected_lanes  # highway-env's default is blind across them
+
+
+def test_complexity_parts_count_the_routes_events_and_the_traffic_around_the_start():
+    from bluevla.models.toolkit.loop_baselines import COMPLEXITY_RADIUS_M, complexity_parts
+
+    highway, merge, exit_ = (complexity_parts(name, 0, 1000) for name in ("highway", "merge", "exit"))
+    assert highway.sub_scenarios == 0  # one straight road, one lane
+    assert merge.sub_scenarios == 1  # the on-ramp joins the route's road once
+    assert exit_.sub_scenarios == 6  # the exit route's six lane changes
+    assert all(p.weather == 0 and 0 <= p.opposing <= p.density for p in (highway, merge, exit_))
+    assert exit_.density > highway.density > 0  # exit starts in denser traffic (vehicles within the radius)
+    assert COMPLEXITY_RADIUS_M == 50.0

@@ -13,8 +13,10 @@ import pytest
 from bluevla.models.features import FeatureRecorder, read_features
 from bluevla.models.toolkit.loop import LoopConfig, check_resume, train
 from bluevla.models.toolkit.loop_baselines import (
+    ComplexityParts,
     complexity_episodes,
     complexity_threshold,
+    composite_scores,
     oracle_episodes,
     sweep_thresholds,
 )
@@ -136,7 +138,8 @@ def test_route_oracle_and_complexity_gate_are_composed_from_the_always_mode_runs
     assert [(e.route_id, e.seed, e.language_frames) for e in episodes] == [("a", 1, 4), ("a", 2, 4), ("b", 1, 0),
                                                                             ("b", 2, 0)]
     scores = {("a", 1): 7, ("a", 2): 2, ("b", 1): 5, ("b", 2): 1}
-    assert complexity_threshold([1, 2, 5, 7], 0.5) == 4 and complexity_threshold([2, 2, 2], 0.0) == 3
+    assert complexity_threshold([1, 2, 5, 7], 0.5) == 3.5  # half the episodes at or above it
+    assert complexity_threshold([2, 2, 2], 0.0) > 2  # none above
     picked = complexity_episodes(lang, direct, scores, threshold=5)
     assert [(e.route_id, e.seed, bool(e.language_frames)) for e in picked] == [
         ("a", 1, True), ("a", 2, False), ("b", 1, True), ("b", 2, False)]
@@ -191,3 +194,15 @@ def test_an_episode_is_complete_only_when_its_summary_says_it_drove(tmp_path):
     assert not is_complete(folder)
     (folder / "summary.json").unlink()
     assert not is_complete(folder)
+
+
+def test_complexity_composite_standardises_each_part_over_the_collection():
+    parts = {"c1": ComplexityParts(1, 0, 10, 0), "c2": ComplexityParts(3, 0, 20, 2),
+             "e1": ComplexityParts(3, 0, 10, 1)}
+    scores = composite_scores(parts, ["c1", "c2"])
+    # over c1, c2: sub-scenarios mean 2 std 1, density mean 15 std 5, opposing mean 1 std 1; weather constant: 0
+    assert scores == pytest.approx({"c1": -3.0, "c2": 3.0, "e1": 0.0})
+    # a part in metres or in vehicles weighs the same once standardised: density × 10 changes nothing
+    tenfold = {k: ComplexityParts(p.sub_scenarios, p.weather, 10 * p.density, p.opposing) for k, p in parts.items()}
+    assert composite_scores(tenfold, ["c1", "c2"]) == pytest.approx(scores)
+    assert set(composite_scores(parts, ["c1"]).values()) == {0.0}  # one reference episode: nothing to standardise
