@@ -34,6 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="JSON {route_id: 0|1} for --features DIR (default DIR/labels.json)")
     train.add_argument("--tau", type=float, default=0.10,
                        help="--manifest: a route is labelled 1 if mean(SR_lang - SR_direct) > tau")
+    train.add_argument("--label", action="append", default=None, metavar="KEY=VALUE",
+                       help="--manifest: a frame-labelling parameter (labels.LabelConfig: region_threshold, "
+                            "cell_size_m, dilate_cells, max_regions, weight_*, cleaning_*, granularities=route+frame"
+                            ", …; docs/toolkit.md); repeatable")
     train.add_argument("--out", type=Path, required=True, help="GATE.onnx (GATE.json is written beside it)")
     train.add_argument("--hidden-dim", type=int, default=128)
     train.add_argument("--dropout", type=float, default=0.5)
@@ -55,6 +59,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--json", type=Path, default=None, help="write the metrics report here")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=_train)
+
+    sens = sub.add_parser("sensitivity", help="how the learned gate changes with each frame-labelling parameter")
+    sens.add_argument("--manifest", type=Path, required=True, help="outcome manifest (e.g. a loop's labels/manifest)")
+    sens.add_argument("--tau", type=float, default=0.10, help="route label threshold of every variant")
+    sens.add_argument("--vary", action="append", default=None, metavar="KEY=V1,V2",
+                      help="values to try for one parameter (repeatable; default: the main ones, see docs)")
+    sens.add_argument("--epochs", type=int, default=100, help="gate training epochs per variant")
+    sens.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD, help="θ the gates are compared at")
+    sens.add_argument("--json", type=Path, default=None, help="write the report here (and a .md beside it)")
+    sens.set_defaults(func=_sensitivity)
 
     export = sub.add_parser("export", help="GateMLP weights (.safetensors or weights-only .pt) → checked ONNX gate")
     export.add_argument("weights", type=Path)
@@ -121,9 +135,14 @@ def _train(args: argparse.Namespace) -> int:
         report,
         train_gate,
     )
+    from bluevla.models.toolkit.label_sensitivity import parse_label_overrides
 
+    overrides = parse_label_overrides(args.label)
+    if overrides and args.manifest is None:
+        raise ValueError("--label: frame-labelling parameters apply to --manifest only")
     if args.manifest is not None:
-        data, data_source = load_manifest_dataset(args.manifest, tau=args.tau), {"manifest": str(args.manifest)}
+        data = load_manifest_dataset(args.manifest, tau=args.tau, label_overrides=overrides)
+        data_source = {"manifest": str(args.manifest), "label_overrides": overrides}
     elif args.features.is_dir():
         data = load_features_with_labels(args.features, args.labels)
         data_source = {"features": str(args.features), "labels": str(args.labels or args.features / "labels.json")}
@@ -149,6 +168,29 @@ def _train(args: argparse.Namespace) -> int:
     _print_gate(meta, args.out)
     if args.json is not None:
         _write_json(args.json, report(result, threshold, config, meta))
+    return 0
+
+
+def _sensitivity(args: argparse.Namespace) -> int:
+    from bluevla.models.toolkit.gate_train import TrainConfig
+    from bluevla.models.toolkit.label_sensitivity import markdown, parse_label_overrides, sensitivity
+    from bluevla.models.toolkit.labels import LabelConfig
+
+    variations = None
+    for item in args.vary or []:
+        key, sep, values = item.partition("=")
+        key = key.strip().replace("-", "_")
+        tried = tuple(parse_label_overrides([f"{key}={v.strip()}"])[key] for v in values.split(",") if v.strip())
+        if not sep or not tried:
+            raise ValueError(f"--vary {item!r}: expected KEY=V1,V2,…")
+        variations = {**(variations or {}), key: tried}
+    result = sensitivity(args.manifest, base=LabelConfig(tau=args.tau), variations=variations,
+                         train_config=TrainConfig(epochs=args.epochs), threshold=args.threshold)
+    table = markdown(result)
+    print(table, end="")
+    if args.json is not None:
+        _write_json(args.json, result)
+        args.json.with_suffix(".md").write_text(table)
     return 0
 
 

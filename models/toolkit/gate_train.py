@@ -104,7 +104,7 @@ def require_both_classes(label: np.ndarray, where: str) -> None:
                          "(check the labels, or --tau for a manifest)")
 
 
-def _probabilities(module: Any, hidden: np.ndarray) -> np.ndarray:
+def module_probabilities(module: Any, hidden: np.ndarray) -> np.ndarray:
     import torch
 
     with torch.no_grad():
@@ -154,7 +154,7 @@ def train_gate(data: TrainingData, config: TrainConfig, *, threshold: float = 0.
 
     val_hidden = np.ascontiguousarray(data.hidden[in_val], dtype=np.float32)
     val_labels = data.label[in_val]
-    val_probs = _probabilities(module, val_hidden) if len(val_hidden) else np.zeros(0, np.float32)
+    val_probs = module_probabilities(module, val_hidden) if len(val_hidden) else np.zeros(0, np.float32)
     if choose_threshold is not None and target_ratio is not None:
         raise ValueError("--choose-threshold and --target-ratio both choose the threshold: give one")
     if (choose_threshold is not None or target_ratio is not None) and not len(val_probs):
@@ -165,7 +165,7 @@ def train_gate(data: TrainingData, config: TrainConfig, *, threshold: float = 0.
         raise ValueError(f"--choose-threshold: unknown {choose_threshold!r}; known: f1")
     elif target_ratio is not None:
         threshold = threshold_for_ratio(val_probs, target_ratio)
-    train_probs = _probabilities(module, x_train.numpy())
+    train_probs = module_probabilities(module, x_train.numpy())
     result = TrainResult(
         module=module,
         train_metrics=binary_scores(y_train.numpy(), train_probs, threshold),
@@ -234,12 +234,13 @@ def load_features_with_labels(directory: str | Path, labels_path: str | Path | N
     return TrainingData(table.hidden[rows], label, routes[rows])
 
 
-def load_manifest_dataset(manifest: str | Path, *, tau: float = 0.10) -> TrainingData:
+def load_manifest_dataset(manifest: str | Path, *, tau: float = 0.10,
+                          label_overrides: dict[str, Any] | None = None) -> TrainingData:
     """Labels built from closed-loop outcomes by `bluevla.models.toolkit.labels` (route + frame granularity,
-    cleaned)."""
+    cleaned), with any LabelConfig field overridden (`gate train --label KEY=VALUE`)."""
     from bluevla.models.toolkit.labels import LabelConfig, build_dataset
 
-    built = build_dataset(manifest, LabelConfig(tau=tau))
+    built = build_dataset(manifest, LabelConfig(**{"tau": tau, **(label_overrides or {})}))
     return TrainingData(np.asarray(built.hidden, np.float32), np.asarray(built.label, np.float32),
                         np.asarray(built.route_id).astype(str))
 

@@ -181,11 +181,22 @@ def test_train_cli_writes_checked_gate_and_report(tmp_path):
 def test_train_cli_from_outcome_manifest(tmp_path):
     """Recorded features + closed-loop outcomes → labels (bluevla.models.toolkit.labels) → gate: the labelled
     routes separate."""
+    manifest = _helpful_routes_manifest(tmp_path)
+    report_path = tmp_path / "report.json"
+    assert main(["gate", "train", "--manifest", str(manifest), "--out", str(tmp_path / "g.onnx"), "--epochs", "15",
+                 "--batch-size", "128", "--val-fraction", "0.34", "--json", str(report_path), "--no-progress"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["val"]["positives"] > 0 and report["val"]["auc"] > 0.9
+
+
+def _helpful_routes_manifest(tmp_path):
+    """12 routes × 2 seeds × 2 modes: language succeeds on the even routes where direct collides; the hidden
+    states carry the route's kind along one direction, as a backbone's would."""
     from outcome_builders import record, write_manifest, write_results
 
     rng = np.random.default_rng(0)
     direction = rng.choice([-1.0, 1.0], D)
-    helpful = {r for r in range(12) if r % 2 == 0}  # language succeeds, direct collides; others: both succeed
+    helpful = {r for r in range(12) if r % 2 == 0}
     runs = []
     for mode in ("language", "direct"):
         for seed in (0, 1):
@@ -193,16 +204,47 @@ def test_train_cli_from_outcome_manifest(tmp_path):
             with FeatureRecorder(folder) as recorder:
                 for r in range(12):
                     records.append(record(f"RouteScenario_{r}_rep0", success=mode == "language" or r not in helpful))
-                    for frame in range(15):  # hidden states carry the route's kind, as a backbone's would
+                    for frame in range(15):
                         h = rng.standard_normal(D) + (0.08 if r in helpful else -0.08) * direction
                         recorder.write(h.astype(np.float32), {
                             "route_id": f"RouteScenario_{r}_rep0", "seed": seed, "frame": frame, "mode": mode,
                             "x": 0.7 * frame, "y": -2.5, "yaw": 0.0, "speed": 5.0, "acceleration": 0.0})
             write_results(tmp_path / f"{mode}_{seed}.json", records)
             runs.append({"mode": mode, "seed": seed, "results": f"{mode}_{seed}.json", "features": folder.name})
-    manifest = write_manifest(tmp_path / "manifest.json", runs)
-    report_path = tmp_path / "report.json"
-    assert main(["gate", "train", "--manifest", str(manifest), "--out", str(tmp_path / "g.onnx"), "--epochs", "15",
-                 "--batch-size", "128", "--val-fraction", "0.34", "--json", str(report_path), "--no-progress"]) == 0
-    report = json.loads(report_path.read_text())
-    assert report["val"]["positives"] > 0 and report["val"]["auc"] > 0.9
+    return write_manifest(tmp_path / "manifest.json", runs)
+
+
+def test_label_parameters_reach_the_labels_and_bad_ones_are_named(tmp_path, capsys):
+    from bluevla.models.toolkit.gate_train import load_manifest_dataset
+    from bluevla.models.toolkit.label_sensitivity import parse_label_overrides
+
+    manifest = _helpful_routes_manifest(tmp_path)
+    mixed = load_manifest_dataset(manifest)
+    route_only = load_manifest_dataset(manifest, label_overrides=parse_label_overrides(["granularities=route"]))
+    assert len(route_only.label) * 2 == len(mixed.label)  # mixing doubles every kept frame
+    assert parse_label_overrides(["dilate-cells=2", "region_threshold=0.3"]) == {"dilate_cells": 2,
+                                                                                "region_threshold": 0.3}
+    for bad, named in (["cell_size=3"], "cell_size_m"), (["dilate_cells=1.5"], "integer"), (["granularities=x"],
+                                                                                              "granularities"):
+        with pytest.raises(ValueError, match=named):
+            parse_label_overrides(bad)
+    argv = ["gate", "train", "--features", str(tmp_path / "features_direct_0"), "--label", "max_regions=2",
+            "--out", str(tmp_path / "g.onnx")]
+    assert main(argv) == 2 and "--manifest only" in capsys.readouterr().err
+
+
+def test_sensitivity_retrains_per_variant_and_compares_on_the_same_frames(tmp_path):
+    from bluevla.models.toolkit.gate_train import TrainConfig
+    from bluevla.models.toolkit.label_sensitivity import markdown, sensitivity
+
+    manifest = _helpful_routes_manifest(tmp_path)
+    report = sensitivity(manifest, variations={"granularities": (("route",),), "tau": (1.0,)},
+                         train_config=TrainConfig(epochs=15, batch_size=128))
+    default, route_only, strict = report["rows"]
+    assert default["parameter"] == "default" and default["agreement"] == 1.0 and default["rank_correlation"] == 1.0
+    assert default["auc_default_labels"] > 0.9 and report["fixed_frames"] > 0
+    assert route_only["status"] == "trained" and route_only["rows"] * 2 == default["rows"]
+    assert 0.5 < route_only["agreement"] <= 1.0
+    # tau 1.0: no route can gain more than that from language, so every label is 0 and no gate can be trained
+    assert strict["positive_rows"] == 0 and strict["status"].startswith("not trained")
+    assert "| granularities | route |" in markdown(report)
