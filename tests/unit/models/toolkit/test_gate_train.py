@@ -248,3 +248,16 @@ def test_sensitivity_retrains_per_variant_and_compares_on_the_same_frames(tmp_pa
     # tau 1.0: no route can gain more than that from language, so every label is 0 and no gate can be trained
     assert strict["positive_rows"] == 0 and strict["status"].startswith("not trained")
     assert "| granularities | route |" in markdown(report)
+
+
+def test_sensitivity_cli_writes_json_and_markdown_and_names_a_bad_vary(tmp_path, capsys):
+    manifest = _helpful_routes_manifest(tmp_path)
+    out = tmp_path / "sens.json"
+    assert main(["gate", "sensitivity", "--manifest", str(manifest), "--vary", "dilate_cells=0,2", "--epochs", "3",
+                 "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert [(r["parameter"], r["value"]) for r in report["rows"]] == [("default", None), ("dilate_cells", 0),
+                                                                      ("dilate_cells", 2)]
+    assert out.with_suffix(".md").read_text().startswith("Label sensitivity")
+    assert main(["gate", "sensitivity", "--manifest", str(manifest), "--vary", "dilate=1"]) == 2
+    assert "dilate_cells" in capsys.readouterr().err  # the known keys are named
