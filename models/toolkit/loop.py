@@ -232,6 +232,24 @@ def train(cfg: LoopConfig, frames: Any, labels: dict[str, Any]) -> dict[str, Any
             "frames": len(frames), "train_metrics": result.train_metrics, "reused": False}
 
 
+def label_sensitivity(cfg: LoopConfig, manifest: Path, training: dict[str, Any]) -> dict[str, Any] | None:
+    """Phase 3b: the learned gate against gates trained on one-parameter variants of the frame labels
+    (`label_sensitivity`), written to OUT/labels/sensitivity.{json,md}; None when no gate was learnt."""
+    from bluevla.clients.sim.results import write_json
+    from bluevla.models.toolkit.gate_train import TrainConfig
+    from bluevla.models.toolkit.label_sensitivity import markdown, sensitivity
+    from bluevla.models.toolkit.labels import LabelConfig
+
+    if training["status"] != "trained":
+        return None
+    report = sensitivity(manifest, base=LabelConfig(tau=cfg.tau), train_config=TrainConfig(epochs=cfg.epochs, seed=0),
+                         threshold=cfg.threshold)
+    path = Path(cfg.out) / "labels" / "sensitivity.json"
+    write_json(path, report)
+    path.with_suffix(".md").write_text(markdown(report))
+    return report
+
+
 def _stats(cfg: LoopConfig, config: str) -> list[Any]:
     return [read_stats(e.folder(cfg.out)) for e in episodes_of(cfg, "eval", (config,), cfg.evaluation_seeds)]
 
@@ -371,6 +389,10 @@ def run_loop(cfg: LoopConfig, *, progress: bool = True) -> dict[str, Any]:
         training = train(cfg, frames, labels)
         bar.say("train: " + (f"{training['gate']} ({training['frames']} rows)" if training["status"] == "trained"
                              else f"not trained: {training['reason']}"))
+        sens = label_sensitivity(cfg, manifest, training)
+        if sens is not None:
+            bar.say(f"labels: sensitivity of the learned gate over {len(sens['rows']) - 1} label variants → "
+                    "labels/sensitivity.md")
         sweep = sweep_thresholds(read_features(out / "labels" / "features").columns, cfg.sweep_ratios)
         rows = evaluate(cfg, bar, training, sweep, servers)
     report = {
@@ -381,6 +403,7 @@ def run_loop(cfg: LoopConfig, *, progress: bool = True) -> dict[str, Any]:
         "labels": {k: v for k, v in labels.items() if k not in ("critical_cells",)},
         "impact": impact["summary"],
         "training": training,
+        "sensitivity": sens,
         "sweep": sweep,
         "servers": servers,
         "wall_s": time.monotonic() - started,

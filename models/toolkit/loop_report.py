@@ -75,6 +75,15 @@ def markdown(report: dict[str, Any]) -> str:
     else:
         lines.append(f"- learned gate: {training['gate']} (sha256 {training['sha256'][:16]}…), θ = "
                      f"{training['threshold']}, trained on {training['frames']} rows")
+    sens = report.get("sensitivity")
+    trained = [r for r in (sens or {}).get("rows", [])[1:] if r.get("status") == "trained"]
+    if trained:
+        worst = min(trained, key=lambda r: r["agreement"])
+        lines.append(f"- label sensitivity (labels/sensitivity.md): over {len(trained)} one-parameter variants of "
+                     f"the frame labels, the retrained gate's decisions agree with the learned gate's on "
+                     f"{100 * worst['agreement']:.1f}–{100 * max(r['agreement'] for r in trained):.1f} % of "
+                     f"{sens['fixed_frames']} frames (least: {worst['parameter']} = {worst['value']}); language "
+                     f"ratio {min(r['ratio'] for r in trained):.3f}–{max(r['ratio'] for r in trained):.3f}")
     lines += ["- model ms/frame: the server's compute per frame; loop ms/tick: the whole agent step (render, "
               "request, control and physics), both means over frames.",
               "", f"![language ratio vs success rate]({report['plot']})", ""]

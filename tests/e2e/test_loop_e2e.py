@@ -42,7 +42,7 @@ def first(tmp_path_factory):
 def test_one_class_labels_are_reported_and_every_other_row_is_measured(first):
     out, done, report = first
     assert [r["kind"] for r in report["rows"]] == KINDS
-    assert report["training"]["status"] == "not trained"
+    assert report["training"]["status"] == "not trained" and report["sensitivity"] is None
     assert "a gate needs both classes" in report["training"]["reason"]
     assert "learned gate not trained" in done.stdout
     assert "**not trained**" in (out / "report.md").read_text() and (out / report["plot"]).stat().st_size > 1000
