@@ -2,10 +2,15 @@
 
 Token accuracy: position by position over the expert's tokens (EOS included), a missing token counts as wrong;
 exact match: the decoded text equals the expert's; plus how many answers end with EOS and their length in tokens.
+Where the errors come from: the template (the text with its numbers masked, "Slowing down for the car ahead, #
+m away.") says which reason the model gave; `template_match` is the share of frames that give the expert's
+reason, with the token accuracy of those frames and of the others, and the commonest confusions.
 """
 
 from __future__ import annotations
 
+import re
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +21,11 @@ def token_accuracy(predicted: list[int], expected: list[int]) -> float:
     """Fraction of `expected` positions where `predicted` has the same token."""
     hits = sum(p == e for p, e in zip(predicted, expected))
     return hits / max(len(expected), 1)
+
+
+def template(text: str) -> str:
+    """The commentary with its numbers masked: which sentence (reason) it is, whatever the values."""
+    return re.sub(r"\d+(\.\d+)?", "#", text.strip())
 
 
 def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: int = 200) -> dict[str, Any]:
@@ -29,7 +39,8 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
     tok, eos = policy.model.tokenizer, policy.model.eos_token_id
     data = make_dataset(load_shards(data_dir))
     idx = np.linspace(0, len(data) - 1, min(n_frames, len(data))).astype(int)
-    acc, exact, ends, lengths, examples = [], [], [], [], []
+    acc, exact, ends, lengths, examples, same = [], [], [], [], [], []
+    confusions: Counter[tuple[str, str]] = Counter()
     for i in idx:
         frame = Frame(data.images[i], float(data.speed[i]), data.target_points[i].astype(np.float32), mode="language")
         out = policy.infer(frame)
@@ -40,6 +51,9 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
         ended = out.generated_tokens < policy.max_new_tokens or predicted[-1:] == [eos]
         acc.append(token_accuracy(predicted if ended else predicted[:-1], expected))
         exact.append((out.text or "").strip() == expected_text)
+        same.append(template(out.text or "") == template(expected_text))
+        if not same[-1]:
+            confusions[(template(expected_text), template(out.text or ""))] += 1
         ends.append(ended)
         lengths.append(out.generated_tokens)
         if len(examples) < 12:
@@ -47,4 +61,13 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
     return {"backbone": str(backbone), "data": str(data_dir), "frames": len(idx),
             "token_accuracy": float(np.mean(acc)), "exact_match": float(np.mean(exact)),
             "ends_with_eos": float(np.mean(ends)), "tokens_mean": float(np.mean(lengths)),
-            "tokens_max": int(np.max(lengths)), "examples": examples}
+            "tokens_max": int(np.max(lengths)), "template_match": float(np.mean(same)),
+            "token_accuracy_template_match": _mean_where(acc, same, True),
+            "token_accuracy_template_mismatch": _mean_where(acc, same, False),
+            "confusions": [{"expert": e, "model": m, "frames": n} for (e, m), n in confusions.most_common(6)],
+            "examples": examples}
+
+
+def _mean_where(values: list[float], mask: list[bool], want: bool) -> float | None:
+    chosen = [v for v, m in zip(values, mask) if m == want]
+    return float(np.mean(chosen)) if chosen else None

@@ -15,7 +15,7 @@ from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.toolkit.drive_batch import layout, packed_forward
 from bluevla.models.toolkit.drive_data import ModelDriven, load_shards
-from bluevla.models.toolkit.drive_eval import token_accuracy
+from bluevla.models.toolkit.drive_eval import template, token_accuracy
 from bluevla.models.toolkit.drive_train import (
     Dataset,
     SampleMaker,
@@ -122,6 +122,14 @@ def test_bf16_autocast_only_where_the_cpu_has_native_bf16():
 def test_token_accuracy_counts_missing_tokens_as_wrong():
     assert token_accuracy([1, 2, 3], [1, 2, 3]) == 1.0
     assert token_accuracy([1, 9], [1, 2, 3, 4]) == 0.25
+
+
+def test_a_commentarys_template_is_its_reason_whatever_the_numbers():
+    assert template("Slowing down for the car ahead, 16 m away.") == template("Slowing down for the car ahead, 7 m "
+                                                                             "away.") == "Slowing down for the car "\
+                                                                                         "ahead, # m away."
+    assert template("Keeping the lane at 24.5 m/s. ") == "Keeping the lane at # m/s."
+    assert template("Slowing down for the bend at 9 m/s.") != template("Slowing down for the car ahead, 9 m away.")
 
 
 def test_a_dagger_round_goes_on_from_the_given_weights_and_refuses_another_shape():
