@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +54,7 @@ class LoopConfig:
     device: str | None = None  # the servers' --device
     timeout_s: float = 120.0  # per reply
     ready_timeout_s: float = 600.0  # per server start
+    clients: int = 1  # simulator clients driving collection episodes at once (results do not depend on it)
 
     def __post_init__(self) -> None:
         from bluevla.clients.sim.scenarios import SCENARIOS
@@ -60,7 +63,7 @@ class LoopConfig:
         if unknown or not self.scenarios:
             raise ValueError(f"--scenarios: unknown scenario {unknown[0]!r}; choose from {', '.join(SCENARIOS)}"
                              if unknown else "--scenarios: give at least one")
-        for name in ("routes", "seeds", "eval_seeds", "epochs"):
+        for name in ("routes", "seeds", "eval_seeds", "epochs", "clients"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(self, name)}")
         if self.first_seed < MIN_SEED:
@@ -116,6 +119,7 @@ class Progress:
     enabled: bool
     bar: Any = None
     started: float = field(default_factory=time.monotonic)
+    lock: threading.Lock = field(default_factory=threading.Lock)  # collection clients step it from threads
 
     def __enter__(self) -> Progress:
         from tqdm import tqdm
@@ -131,8 +135,9 @@ class Progress:
         self.bar.refresh()
 
     def step(self, what: str) -> None:
-        self.bar.set_description(what)
-        self.bar.update(1)
+        with self.lock:
+            self.bar.set_description(what)
+            self.bar.update(1)
 
     def say(self, message: str) -> None:
         stamp = f"[{time.monotonic() - self.started:6.0f} s] "
@@ -152,7 +157,9 @@ def drive_all(cfg: LoopConfig, progress: Progress, name: str, extra: list[str],
               work: list[tuple[Episode, str, bool]], servers: list[dict[str, Any]], *,
               pending: set[Episode] | None = None) -> None:
     """Drive (episode, mode, record) items not yet complete through one server started for them (none is started
-    when nothing is pending); the server is stopped by PID afterwards, whatever happens."""
+    when nothing is pending); the server is stopped by PID afterwards, whatever happens. Recorded items (the
+    collection) go `cfg.clients` at a time, each a `bluevla sim` process of its own, so the batched engine serves
+    them together; the others one at a time, so that their latencies compare with every gate's evaluation."""
     out = Path(cfg.out)
     waiting = pending if pending is not None else {e for e, _, _ in work if not is_complete(e.folder(out))}
     todo = [item for item in work if item[0] in waiting]
@@ -167,14 +174,30 @@ def drive_all(cfg: LoopConfig, progress: Progress, name: str, extra: list[str],
                       ready_timeout_s=cfg.ready_timeout_s) as server:
         progress.say(f"{name}: ready on {server.url} after {server.ready_s:.1f} s")
         servers.append({"config": name, "args": extra, "ready_s": server.ready_s, "log": str(log.relative_to(out))})
-        for episode, mode, record in todo:
+
+        def one(item: tuple[Episode, str, bool], in_process: bool = True) -> None:
+            episode, mode, record = item
             try:
                 drive(episode, out, server.url, mode=mode, max_steps=cfg.max_steps, record=record,
-                      features=features, timeout_s=cfg.timeout_s)
+                      features=features, timeout_s=cfg.timeout_s, in_process=in_process)
             except RuntimeError as exc:
                 state = "running" if server.alive() else "exited"
                 raise RuntimeError(f"{exc}; the server has {state}, its log: {log}\n{server.log_tail()}") from None
             progress.step(f"{name} {episode.scenario} s{episode.seed} r{episode.route}")
+
+        together = [item for item in todo if item[2]] if cfg.clients > 1 else []
+        if together:
+            with ThreadPoolExecutor(max_workers=cfg.clients) as pool:  # threads only wait on sim processes
+                futures = [pool.submit(one, item, False) for item in together]
+                try:
+                    for future in as_completed(futures):
+                        future.result()
+                finally:  # the first failure: nothing new starts, the running ones finish
+                    for future in futures:
+                        future.cancel()
+        for item in todo:
+            if item not in together:
+                one(item)
 
 
 def collect(cfg: LoopConfig, progress: Progress, servers: list[dict[str, Any]]) -> list[Episode]:

@@ -3,7 +3,8 @@
 Each episode (phase, config, scenario, seed, route) is one `bluevla sim` run of one route (the runner API, in
 process) in its own folder, `OUT/<phase>/<config>/<scenario>/s<seed>/r<route>/`. The runner writes results.json,
 manifest.json, steps.jsonl, then summary.json last; an episode whose summary.json says it drove (no service
-error) is complete and is skipped on resume, so a crash loses at most the episode being driven. `started.json`
+error) is complete and is skipped on resume, so a crash loses at most the episodes being driven (one, or
+`--clients` of them). `started.json`
 (wall-clock time of the attempt) is written before each attempt: feature rows recorded before it belong to an
 earlier, interrupted attempt (`loop_labels`).
 """
@@ -11,9 +12,12 @@ earlier, interrupted attempt (`loop_labels`).
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from bluevla.clients.serve_process import ServeProcess, free_port
 
@@ -68,9 +72,10 @@ def started_at(folder: Path) -> float:
 
 
 def drive(episode: Episode, out: Path, url: str, *, mode: str, max_steps: int | None, record: bool = False,
-          features: Path | None = None, timeout_s: float = 120.0) -> Path:
+          features: Path | None = None, timeout_s: float = 120.0, in_process: bool = True) -> Path:
     """Drive one episode through the service at `url`; returns its folder. A service failure (the route ends as
-    'Agent crashed') leaves the episode incomplete and raises RuntimeError naming it."""
+    'Agent crashed') leaves the episode incomplete and raises RuntimeError naming it. `in_process=False` runs it
+    as a `bluevla sim` process of its own (several at once, each with its own simulator and interpreter)."""
     from bluevla.clients.sim.results import write_json
     from bluevla.clients.sim.runner import SimSettings, run
 
@@ -81,12 +86,32 @@ def drive(episode: Episode, out: Path, url: str, *, mode: str, max_steps: int | 
     settings = SimSettings(url=url, scenario=episode.scenario, out=folder, episodes=1, first_episode=episode.route,
                            seed=episode.seed, mode=mode, max_steps=max_steps, record=record,
                            features=features if record else None, timeout_s=timeout_s, ready_timeout_s=60.0)
-    summary = run(settings, progress=False)
+    summary = run(settings, progress=False) if in_process else _run_sim_process(settings)
     error = summary["routes"][0].get("error")
     if error:
         (folder / SUMMARY).unlink(missing_ok=True)  # not complete: the next run drives it again
         raise RuntimeError(f"{folder}: the service failed during the episode ({error})")
     return folder
+
+
+def _run_sim_process(settings: Any) -> dict:
+    """`bluevla sim` for one route in a child process (stopped with the loop); its summary.json, or RuntimeError
+    with the tail of its output when it wrote none."""
+    s = settings
+    argv = [sys.executable, "-m", "bluevla.service.cli", "sim", "--url", s.url, "--scenario", s.scenario,
+            "--out", str(s.out), "--episodes", "1", "--first-episode", str(s.first_episode), "--seed", str(s.seed),
+            "--mode", s.mode, "--timeout", repr(s.timeout_s), "--ready-timeout", repr(s.ready_timeout_s),
+            "--no-progress"]
+    if s.max_steps is not None:
+        argv += ["--max-steps", str(s.max_steps)]
+    if s.record:
+        argv += ["--record", "--features", str(s.features)]
+    done = subprocess.run(argv, capture_output=True, text=True, check=False)
+    path = Path(s.out) / SUMMARY
+    if not path.is_file():
+        tail = (done.stdout + done.stderr)[-2000:]
+        raise RuntimeError(f"{s.out}: bluevla sim exited {done.returncode} without a summary\n{tail}")
+    return json.loads(path.read_text())
 
 
 def read_stats(folder: Path) -> EpisodeStats:

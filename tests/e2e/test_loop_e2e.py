@@ -21,8 +21,9 @@ from serve_support import BLUEVLA
 pytest.importorskip("highway_env")
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]  # about a minute on an idle 2-core machine
 
+# --clients 2: the four collection episodes go two at a time, each a bluevla sim process of its own
 ARGS = ["--routes", "2", "--seeds", "1", "--eval-seeds", "1", "--max-steps", "3", "--sweep-ratios", "0.25",
-        "--epochs", "5", "--no-progress"]
+        "--clients", "2", "--epochs", "5", "--no-progress"]
 KINDS = ["language", "direct", "random", "speed", "acceleration", "steering", "complexity", "oracle", "mlp"]
 
 
@@ -59,6 +60,10 @@ def test_one_class_labels_are_reported_and_every_other_row_is_measured(first):
     seeds = report["seeds"]
     assert seeds == {"collection": [1000], "evaluation": [1001]}
     assert {int(p.parent.name[1:]) for p in (out / "collect").glob("*/highway/*/r0")} == {1000}
+    # --clients 2: collection episodes overlapped in time (started.json before, summary.json last)
+    spans = sorted((json.loads((f / "started.json").read_text())["time"], (f / "summary.json").stat().st_mtime)
+                   for f in (out / "collect").glob("*/highway/s1000/r*"))
+    assert len(spans) == 4 and any(b[0] < a[1] for a, b in zip(spans, spans[1:]))
 
 
 def test_a_second_run_resumes_without_driving_and_reproduces_the_labels(first):
@@ -92,3 +97,8 @@ def test_with_two_label_classes_the_learned_gate_is_trained_served_and_evaluated
     started = {s["config"] for s in trained["servers"]}
     assert f"learned_{trained['training']['sha256'][:12]}" in started and not started & {"collect", *(
         f"{kind}_{e['threshold']:.6g}" for kind, entries in report["sweep"].items() for e in entries)}
+    # the learned gate's sensitivity to the frame-label parameters: every default variant tried, on the same frames
+    sens = trained["sensitivity"]
+    assert sens["rows"][0]["parameter"] == "default" and sens["rows"][0]["agreement"] == 1.0
+    assert len(sens["rows"]) == 1 + 14 and (out / "labels" / "sensitivity.md").is_file()
+    assert "- label sensitivity" in (out / "report.md").read_text()
