@@ -55,6 +55,7 @@ class LoopConfig:
     timeout_s: float = 120.0  # per reply
     ready_timeout_s: float = 600.0  # per server start
     clients: int = 1  # simulator clients driving collection episodes at once (results do not depend on it)
+    learned_ratios: tuple[float, ...] = ()  # extra learned-gate rows: θ giving these ratios on the collection
 
     def __post_init__(self) -> None:
         from bluevla.clients.sim.scenarios import SCENARIOS
@@ -75,6 +76,8 @@ class LoopConfig:
             raise ValueError(f"--threshold: must be in [0, 1], got {self.threshold}")
         if not self.sweep_ratios or not all(0.0 < r <= 1.0 for r in self.sweep_ratios):
             raise ValueError(f"--sweep-ratios: ratios in (0, 1], got {self.sweep_ratios}")
+        if not all(0.0 < r <= 1.0 for r in self.learned_ratios):
+            raise ValueError(f"--learned-ratios: ratios in (0, 1], got {self.learned_ratios}")
 
     @property
     def collection_seeds(self) -> list[int]:
@@ -255,6 +258,20 @@ def train(cfg: LoopConfig, frames: Any, labels: dict[str, Any]) -> dict[str, Any
             "frames": len(frames), "train_metrics": result.train_metrics, "reused": False}
 
 
+def learned_thresholds(cfg: LoopConfig, training: dict[str, Any]) -> list[tuple[float, float]]:
+    """(target ratio, θ) for each of `cfg.learned_ratios`: the learned gate's θ that gives that language ratio on
+    the collection's recorded frames (`gate_calibrate.threshold_for_ratio`)."""
+    from bluevla.models.features import read_features
+    from bluevla.models.gate import load_onnx_gate
+    from bluevla.models.toolkit.gate_calibrate import threshold_for_ratio
+
+    if not cfg.learned_ratios:
+        return []
+    probs = load_onnx_gate(Path(cfg.out) / training["gate"]).probabilities(
+        read_features(Path(cfg.out) / "labels" / "features").hidden)
+    return [(r, float(threshold_for_ratio(probs, r))) for r in cfg.learned_ratios]
+
+
 def label_sensitivity(cfg: LoopConfig, manifest: Path, training: dict[str, Any]) -> dict[str, Any] | None:
     """Phase 3b: the learned gate against gates trained on one-parameter variants of the frame labels
     (`label_sensitivity`), written to OUT/labels/sensitivity.{json,md}; None when no gate was learnt."""
@@ -329,7 +346,8 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
 
     seeds = cfg.evaluation_seeds
     n_sweep = sum(len(v) for v in sweep.values())
-    progress.add(len(episodes_of(cfg, "eval", ("",), seeds)) * (n_sweep + 1 + (training["status"] == "trained")))
+    n_learned = (1 + len(cfg.learned_ratios)) if training["status"] == "trained" else 0  # each with a random row
+    progress.add(len(episodes_of(cfg, "eval", ("",), seeds)) * (n_sweep + max(n_learned, 1) + n_learned))
 
     def gate_runs(name: str, extra: list[str]) -> list[Any]:
         work = [(e, "gate", False) for e in episodes_of(cfg, "eval", (name,), seeds)]
@@ -350,10 +368,23 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
     rate = learned_ratio if learned_ratio is not None else DEFAULT_RANDOM_RATE
     why = "the learned gate's closed-loop ratio" if learned_ratio is not None else \
         f"no learned gate: BLUE's {DEFAULT_RANDOM_RATE}"
-    name = f"random_{rate:.4f}"
-    runs = gate_runs(name, ["--gate-kind", "random", "--threshold", repr(1.0 - rate), "--seed", "0"])
-    rows_by_kind["random"] = [row(f"random (rate {rate:.3f})", "random", runs, threshold=rate,
-                                  note=f"rate = {why}")]
+
+    def random_row(rate: float, why: str, paired: str | None) -> dict[str, Any]:
+        runs = gate_runs(f"random_{rate:.4f}", ["--gate-kind", "random", "--threshold", repr(1.0 - rate),
+                                                 "--seed", "0"])
+        return {**row(f"random (rate {rate:.3f})", "random", runs, threshold=rate, note=f"rate = {why}"),
+                "paired_with": paired}
+
+    rows_by_kind["random"] = [random_row(rate, why, rows_by_kind["mlp"][0]["gate"] if learned_ratio is not None
+                                         else None)]
+    if training["status"] == "trained":
+        for target, threshold in learned_thresholds(cfg, training):  # a serving convenience beside the method's θ
+            name = f"learned_{training['sha256'][:12]}_t{threshold:.6g}"
+            runs = gate_runs(name, ["--gate", str(Path(cfg.out) / training["gate"]), "--threshold", repr(threshold)])
+            gate = f"learned (θ = {threshold:.3g}: ratio {target:g} of the collection's frames)"
+            rows_by_kind["mlp"].append(row(gate, "mlp", runs, threshold=threshold,
+                                           note="θ calibrated to a ratio (a serving convenience, not the method)"))
+            rows_by_kind["random"].append(random_row(_ratio(runs), "that learned row's closed-loop ratio", gate))
     for kind, entries in sweep.items():
         rows_by_kind[kind] = []
         for entry in entries:

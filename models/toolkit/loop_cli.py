@@ -47,6 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="activation ratios on the collection's frames that set the speed / acceleration / steering "
                         "thresholds [0.1,0.25,0.5]")
     p.add_argument("--epochs", type=int, default=100, help="gate training epochs [100]")
+    p.add_argument("--learned-ratios", dest="learned_ratios", type=_floats, default=(),
+                   help="also evaluate the learned gate at the θ giving these language ratios on the collection's "
+                        "frames, each with random at its closed-loop ratio (a serving convenience beside θ) [none]")
     p.add_argument("--clients", type=int, default=1, metavar="N",
                    help="simulator clients driving collection episodes at once, served together by the batched "
                         "engine; the evaluation drives one at a time so latencies compare [1]")
@@ -66,7 +69,7 @@ def loop(args: argparse.Namespace) -> int:
                      seeds=args.seeds, eval_seeds=args.eval_seeds, first_seed=args.first_seed,
                      max_steps=args.max_steps, threshold=args.threshold, tau=args.tau,
                      sweep_ratios=args.sweep_ratios, epochs=args.epochs, device=args.device, timeout_s=args.timeout_s,
-                     clients=args.clients)
+                     clients=args.clients, learned_ratios=args.learned_ratios)
     try:
         report = run_loop(cfg, progress=args.progress)
     except RuntimeError as exc:  # a server that would not start or failed while driving

@@ -63,6 +63,10 @@ def markdown(report: dict[str, Any]) -> str:
     ]
     for r in report["rows"]:
         lines.append("| " + " | ".join(_md(_cell(name, r[name])) for name, _ in COLUMNS) + " |")
+    found = findings(report["rows"])
+    if found:
+        lines += ["", "Findings (driving score, learned gate against its baselines):"]
+        lines += [f"- {_md(f)}" for f in found]
     lines += ["", "Notes:"]
     for r in report["rows"]:
         if r["note"] and r["kind"] != "mlp":  # the learned gate's line follows
@@ -88,6 +92,32 @@ def markdown(report: dict[str, Any]) -> str:
               "request, control and physics), both means over frames.",
               "", f"![language ratio vs success rate]({report['plot']})", ""]
     return "\n".join(lines)
+
+
+def findings(rows: list[dict[str, Any]]) -> list[str]:
+    """The issue's question in words, per learned row that ran: does it beat random at its ratio and every
+    kinematic gate in driving score? (A learned gate that never takes language is said to be one.)"""
+    kinematic = [r for r in rows if r["kind"] in ("speed", "acceleration", "steering") and r["status"] == "ok"]
+    out = []
+    for learned in (r for r in rows if r["kind"] == "mlp" and r["status"] == "ok"):
+        paired = next((r for r in rows if r.get("paired_with") == learned["gate"] and r["status"] == "ok"), None)
+        rivals = ([paired] if paired else []) + kinematic
+        beaten = [r for r in rivals if learned["driving_score"] > r["driving_score"]]
+        text = (f"{learned['gate']}: DS {learned['driving_score']:.1f} at language ratio "
+                f"{learned['language_ratio']:.3f}; random at that ratio "
+                + (f"{paired['driving_score']:.1f}" if paired else "not run")
+                + (f", kinematic gates {min(r['driving_score'] for r in kinematic):.1f}–"
+                   f"{max(r['driving_score'] for r in kinematic):.1f}" if kinematic else ""))
+        if not rivals:
+            verdict = "nothing to compare with"
+        elif len(beaten) == len(rivals):
+            verdict = "it beats them all"
+        else:
+            verdict = f"it does **not** beat {len(rivals) - len(beaten)} of the {len(rivals)}"
+        if learned["language_ratio"] == 0.0:
+            verdict += " (it took language on no frame: its probability stayed below θ everywhere)"
+        out.append(f"{text}: {verdict}.")
+    return out
 
 
 def _md(text: str) -> str:

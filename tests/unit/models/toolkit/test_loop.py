@@ -214,3 +214,20 @@ def test_complexity_composite_standardises_each_part_over_the_collection():
     tenfold = {k: ComplexityParts(p.sub_scenarios, p.weather, 10 * p.density, p.opposing) for k, p in parts.items()}
     assert composite_scores(tenfold, ["c1", "c2"]) == pytest.approx(scores)
     assert set(composite_scores(parts, ["c1"]).values()) == {0.0}  # one reference episode: nothing to standardise
+
+
+def test_findings_say_whether_the_learned_gate_beats_random_at_its_ratio_and_the_kinematic_gates():
+    from bluevla.models.toolkit.loop_report import findings
+
+    def ok(gate, kind, ds, ratio, **extra):
+        return {"gate": gate, "kind": kind, "status": "ok", "driving_score": ds, "language_ratio": ratio, **extra}
+
+    rows = [ok("random (rate 0.200)", "random", 60.0, 0.2, paired_with="learned (θ = 0.3)"),
+            ok("random (rate 0.000)", "random", 50.0, 0.0, paired_with="learned (θ = 0.66)"),
+            ok("speed ≥ 10", "speed", 55.0, 0.25), ok("‖accel‖ ≥ 2", "acceleration", 58.0, 0.25),
+            ok("learned (θ = 0.66)", "mlp", 50.0, 0.0), ok("learned (θ = 0.3)", "mlp", 61.0, 0.21),
+            {"gate": "learned x", "kind": "mlp", "status": "not run"}]
+    never, beats = findings(rows)
+    assert "does **not** beat 3 of the 3" in never and "took language on no frame" in never
+    assert beats.endswith("it beats them all.") and "random at that ratio 60.0" in beats
+    assert "kinematic gates 55.0–58.0" in beats
