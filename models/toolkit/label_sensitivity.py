@@ -11,6 +11,9 @@ frames: the default labelling's kept frames, each once. Per variant:
 - `ratio`: the share of the fixed frames that take language at θ;
 - `agreement`: the share of the fixed frames whose decision equals the default gate's;
 - `rank_correlation`: Spearman's ρ between its probabilities and the default gate's on those frames;
+- `top_overlap`: of the default gate's top `TOP_SHARE` of those frames (what a gate calibrated to that language
+  ratio would send to language), the share this gate also ranks in its top `TOP_SHARE` (telling where θ sends
+  no frame, or every frame, to language under both);
 - `auc_default_labels`: its AUC against the default frame labels (how well it still finds what the default
   labelling marks), when those have both classes.
 
@@ -38,6 +41,19 @@ DEFAULT_VARIATIONS: dict[str, tuple[Any, ...]] = {
     "cleaning_threshold": (0.95, 0.999),
     "granularities": (("route",), ("frame",)),
 }
+
+
+TOP_SHARE = 0.2  # the top_overlap's language ratio
+
+
+def top_overlap(probs: np.ndarray, reference: np.ndarray, share: float = TOP_SHARE) -> float | None:
+    """Share of `reference`'s top `share` frames (by probability) that are also in `probs`'s top `share`."""
+    k = int(round(share * len(probs)))
+    if k < 1:
+        return None
+    mine = set(np.argsort(-probs, kind="stable")[:k].tolist())
+    theirs = np.argsort(-reference, kind="stable")[:k].tolist()
+    return sum(i in mine for i in theirs) / k
 
 
 def parse_label_overrides(items: list[str] | None) -> dict[str, Any]:
@@ -130,6 +146,7 @@ def sensitivity(manifest: str | Path, *, base: LabelConfig | None = None,
         entry.update(status="trained", ratio=float(decisions.mean()),
                      agreement=float((decisions == (default_probs >= threshold)).mean()),
                      rank_correlation=_spearman(probs, default_probs),
+                     top_overlap=top_overlap(probs, default_probs),
                      auc_default_labels=roc_auc(fixed_labels, probs))
         rows.append(entry)
     return {"manifest": str(manifest), "threshold": threshold, "fixed_frames": int(len(fixed)),
@@ -149,17 +166,18 @@ def markdown(report: dict[str, Any]) -> str:
 
     lines = [f"Label sensitivity: {report['fixed_frames']} fixed frames ({report['fixed_positive_frames']} positive "
              f"under the default labels), θ = {report['threshold']:g}", "",
-             "| parameter | value | rows | positive rows | ratio | agreement | rank ρ | AUC vs default labels |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             f"| parameter | value | rows | positive rows | ratio | agreement | rank ρ | top {100 * TOP_SHARE:g} % "
+             "overlap | AUC vs default labels |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in report["rows"]:
         if r.get("status") != "trained":
             lines.append(f"| {r['parameter']} | {num(r['value'], '')} | {r['rows']} | {r['positive_rows']} | "
-                         f"{r.get('status', '')} | | | |")
+                         f"{r.get('status', '')} | | | | |")
             continue
         lines.append(f"| {r['parameter']} | {num(r['value'], '')} | {r['rows']} | {r['positive_rows']} | "
                      f"{r['ratio']:.3f} | {r['agreement']:.3f} | {num(r['rank_correlation'], '.3f')} | "
-                     f"{num(r['auc_default_labels'], '.3f')} |")
+                     f"{num(r['top_overlap'], '.3f')} | {num(r['auc_default_labels'], '.3f')} |")
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["DEFAULT_VARIATIONS", "markdown", "parse_label_overrides", "sensitivity"]
+__all__ = ["DEFAULT_VARIATIONS", "TOP_SHARE", "markdown", "parse_label_overrides", "sensitivity", "top_overlap"]

@@ -87,7 +87,8 @@ def markdown(report: dict[str, Any]) -> str:
                      f"the frame labels, the retrained gate's decisions agree with the learned gate's on "
                      f"{100 * worst['agreement']:.1f}–{100 * max(r['agreement'] for r in trained):.1f} % of "
                      f"{sens['fixed_frames']} frames (least: {worst['parameter']} = {worst['value']}); language "
-                     f"ratio {min(r['ratio'] for r in trained):.3f}–{max(r['ratio'] for r in trained):.3f}")
+                     f"ratio {min(r['ratio'] for r in trained):.3f}–{max(r['ratio'] for r in trained):.3f}; rank "
+                     f"correlation with the learned gate ≥ {min(r['rank_correlation'] or 0 for r in trained):.3f}")
     lines += ["- model ms/frame: the server's compute per frame; loop ms/tick: the whole agent step (render, "
               "request, control and physics), both means over frames.",
               "", f"![language ratio vs success rate]({report['plot']})", ""]

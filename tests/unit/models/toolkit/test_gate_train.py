@@ -248,6 +248,17 @@ def test_sensitivity_retrains_per_variant_and_compares_on_the_same_frames(tmp_pa
     # tau 1.0: no route can gain more than that from language, so every label is 0 and no gate can be trained
     assert strict["positive_rows"] == 0 and strict["status"].startswith("not trained")
     assert "| granularities | route |" in markdown(report)
+    assert default["top_overlap"] == 1.0 and 0.0 <= route_only["top_overlap"] <= 1.0
+
+
+def test_top_overlap_compares_the_frames_each_gate_ranks_highest():
+    from bluevla.models.toolkit.label_sensitivity import top_overlap
+
+    ref = np.arange(10.0)  # top 20 %: frames 9, 8
+    assert top_overlap(ref[::-1].copy(), ref) == 0.0  # the reverse ranking shares none
+    assert top_overlap(np.array([0, 1, 2, 3, 4, 5, 6, 7, 99, 8.0]), ref) == 1.0  # same two, other order
+    assert top_overlap(np.array([0, 1, 2, 3, 4, 5, 6, 50, 99, 8.0]), ref) == 0.5
+    assert top_overlap(np.zeros(2), np.zeros(2)) is None  # 20 % of 2 frames rounds to none
 
 
 def test_sensitivity_cli_writes_json_and_markdown_and_names_a_bad_vary(tmp_path, capsys):

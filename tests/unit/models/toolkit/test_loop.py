@@ -173,12 +173,14 @@ def test_report_lists_every_row_and_escapes_bars(tmp_path):
     ET.fromstring(_svg(rows))  # the fallback plot is well-formed SVG
     report["sensitivity"] = {"fixed_frames": 50, "rows": [
         {"parameter": "default", "status": "trained", "agreement": 1.0, "ratio": 0.2},
-        {"parameter": "dilate_cells", "value": 0, "status": "trained", "agreement": 0.94, "ratio": 0.18},
-        {"parameter": "max_regions", "value": 1, "status": "trained", "agreement": 0.88, "ratio": 0.12},
+        {"parameter": "dilate_cells", "value": 0, "status": "trained", "agreement": 0.94, "ratio": 0.18,
+         "rank_correlation": 0.97},
+        {"parameter": "max_regions", "value": 1, "status": "trained", "agreement": 0.88, "ratio": 0.12,
+         "rank_correlation": 0.9},
         {"parameter": "tau", "value": 1.0, "status": "not trained: one class"}]}
     line = next(x for x in markdown(report).splitlines() if x.startswith("- label sensitivity"))
     assert "over 2 one-parameter variants" in line and "88.0–94.0 % of 50 frames" in line
-    assert "max_regions = 1" in line and "0.120–0.180" in line
+    assert "max_regions = 1" in line and "0.120–0.180" in line and "≥ 0.900" in line
 
 
 def test_config_keeps_seeds_held_out_and_resume_refuses_other_settings(tmp_path):
