@@ -416,6 +416,17 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
             *rows_by_kind["steering"], complexity, oracle, *rows_by_kind["mlp"]]
 
 
+def _add_run(out: Path, wall_s: float) -> tuple[float, int]:
+    """Append this run's wall time to OUT/loop.json; (the folder's total over its recorded runs, their count)."""
+    from bluevla.clients.sim.results import write_json
+
+    path = out / STATE
+    state = json.loads(path.read_text())
+    state["runs"] = [*state.get("runs", []), {"finished": time.time(), "wall_s": wall_s}]
+    write_json(path, state)
+    return sum(r["wall_s"] for r in state["runs"]), len(state["runs"])
+
+
 def run_loop(cfg: LoopConfig, *, progress: bool = True) -> dict[str, Any]:
     """The whole loop (module docstring); returns the report, also written to OUT/report.{json,md,png}."""
     from bluevla.clients.sim.results import write_json
@@ -462,6 +473,7 @@ def run_loop(cfg: LoopConfig, *, progress: bool = True) -> dict[str, Any]:
         "servers": servers,
         "wall_s": time.monotonic() - started,
     }
+    report["wall_s_total"], report["runs_of_folder"] = _add_run(out, report["wall_s"])
     write_report(report, out)
     return report
 

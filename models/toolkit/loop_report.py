@@ -56,7 +56,9 @@ def markdown(report: dict[str, Any]) -> str:
         f"Backbone `{cfg['backbone']}`; scenarios {', '.join(cfg['scenarios'])}; {cfg['routes']} route(s) each; "
         f"collection seeds {_seeds(seeds['collection'])} (language and direct), evaluation seeds "
         f"{_seeds(seeds['evaluation'])}; max steps per route {cfg['max_steps'] or 'the route time limit'}; "
-        f"θ = {cfg['threshold']}; wall time {report['wall_s']:.0f} s.",
+        f"θ = {cfg['threshold']}; wall time {report['wall_s']:.0f} s"
+        + (f" ({report['wall_s_total']:.0f} s over the folder's {report['runs_of_folder']} runs)"
+           if report.get("runs_of_folder", 1) > 1 else "") + ".",
         "",
         "| " + " | ".join(title for _, title in COLUMNS) + " |",
         "| --- | " + " | ".join("---:" for _ in COLUMNS[1:]) + " |",

@@ -70,6 +70,7 @@ def test_a_second_run_resumes_without_driving_and_reproduces_the_labels(first):
     out, _, report = first
     _, again = _loop(out)
     assert again["servers"] == []  # every route was complete
+    assert again["runs_of_folder"] == 2 and again["wall_s_total"] == pytest.approx(report["wall_s"] + again["wall_s"])
     assert again["labels"]["labels_sha256"] == report["labels"]["labels_sha256"]
     assert again["labels"]["hidden_sha256"] == report["labels"]["hidden_sha256"]
     assert [r["success_rate"] for r in again["rows"]] == [r["success_rate"] for r in report["rows"]]

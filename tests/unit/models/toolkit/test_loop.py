@@ -171,6 +171,9 @@ def test_report_lists_every_row_and_escapes_bars(tmp_path):
     assert len(table) == 2 + len(rows) and all(line.count(" | ") == 6 for line in table)
     assert "\\|accel\\|" in text and "**not trained**: all 4 frames are labelled 0" in text
     ET.fromstring(_svg(rows))  # the fallback plot is well-formed SVG
+    assert "wall time 12 s." in text
+    assert "wall time 12 s (40 s over the folder's 3 runs)." in markdown({**report, "wall_s_total": 40.0,
+                                                                         "runs_of_folder": 3})
     report["sensitivity"] = {"fixed_frames": 50, "rows": [
         {"parameter": "default", "status": "trained", "agreement": 1.0, "ratio": 0.2},
         {"parameter": "dilate_cells", "value": 0, "status": "trained", "agreement": 0.94, "ratio": 0.18,
