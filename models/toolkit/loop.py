@@ -99,18 +99,25 @@ class LoopConfig:
 
 
 def check_resume(cfg: LoopConfig) -> None:
-    """Write OUT/loop.json on the first run; refuse an --out started with other settings, naming them."""
+    """Write OUT/loop.json on the first run; refuse an --out started with other settings, naming them. More
+    evaluation seeds than before (--eval-seeds raised: the old ones a prefix of the new) are accepted: the
+    collection, labels and gate stay, and every row is then measured over the longer list of seeds."""
     from bluevla.clients.sim.results import write_json
 
     path = Path(cfg.out) / STATE
     mine = cfg.identity()
     if path.is_file():
-        theirs = json.loads(path.read_text()).get("identity", {})
+        state = json.loads(path.read_text())
+        theirs = state.get("identity", {})
         differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        old_eval, new_eval = theirs.get("evaluation_seeds") or [], mine["evaluation_seeds"]
+        if differ == ["evaluation_seeds"] and new_eval[:len(old_eval)] == old_eval:
+            write_json(path, {**state, "identity": mine})  # more held-out seeds: the evaluation grows
+            return
         if differ:
             raise ValueError(f"--out {cfg.out}: started with other settings ({', '.join(differ)}: "
                              + "; ".join(f"{k} {theirs.get(k)!r} there, {mine.get(k)!r} now" for k in differ)
-                             + "); resume with the same settings or use another --out")
+                             + "); resume with the same settings (or more --eval-seeds) or use another --out")
         return
     write_json(path, {"identity": mine})
 

@@ -197,6 +197,13 @@ def test_config_keeps_seeds_held_out_and_resume_refuses_other_settings(tmp_path)
     check_resume(cfg)  # the same settings resume
     with pytest.raises(ValueError, match="routes 4 there, 5 now"):
         check_resume(LoopConfig(out=tmp_path, seeds=2, eval_seeds=3, routes=5))
+    # more held-out seeds grow the evaluation; fewer, or other collection seeds, are other settings
+    check_resume(LoopConfig(out=tmp_path, seeds=2, eval_seeds=5))
+    assert json.loads((tmp_path / "loop.json").read_text())["identity"]["evaluation_seeds"] == list(range(1002, 1007))
+    with pytest.raises(ValueError, match="evaluation_seeds"):
+        check_resume(LoopConfig(out=tmp_path, seeds=2, eval_seeds=4))
+    with pytest.raises(ValueError, match="collection_seeds"):
+        check_resume(LoopConfig(out=tmp_path, seeds=3, eval_seeds=6))
 
 
 def test_an_episode_is_complete_only_when_its_summary_says_it_drove(tmp_path):
