@@ -14,7 +14,7 @@ import sys
 COMMAND_MODULES = (
     "bluevla.service.serve_cli",  # serve
     "bluevla.models.toolkit.bench_cli",  # bench-model
-    "bluevla.models.toolkit.gate_cli",  # gate import-blue | train | export | calibrate
+    "bluevla.models.toolkit.gate_cli",  # gate import-blue | train | sensitivity | export | calibrate
     "bluevla.models.toolkit.analyze_cli",  # analyze results | impact
     "bluevla.models.toolkit.convert_cli",  # convert simlingo
     "bluevla.models.toolkit.drive_cli",  # train-backbone collect | train | eval-text
