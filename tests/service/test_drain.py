@@ -15,7 +15,10 @@ from serve_support import MSGPACK, HeldPolicy, msgpack_body, until, wait_ready
 
 def test_a_drain_that_times_out_answers_the_rest_with_json_503(tiny_policy, frame):
     held = HeldPolicy(tiny_policy)
-    app = create_app(Settings(queue_size=4, retry_after_s=3), held)
+    # one frame at a time: the batched scheduler admits every frame already queued when it wakes, so with three
+    # posts racing it could start all three together (running 3, waiting 0: a CI run saw it); this test needs one
+    # running and two queued
+    app = create_app(Settings(queue_size=4, retry_after_s=3, max_batch=1), held)
     state = app.state.service
     with TestClient(app) as c:
         wait_ready(c)
