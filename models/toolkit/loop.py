@@ -279,9 +279,12 @@ def learned_thresholds(cfg: LoopConfig, training: dict[str, Any]) -> list[tuple[
     return [(r, float(threshold_for_ratio(probs, r))) for r in cfg.learned_ratios]
 
 
-def label_sensitivity(cfg: LoopConfig, manifest: Path, training: dict[str, Any]) -> dict[str, Any] | None:
+def label_sensitivity(cfg: LoopConfig, manifest: Path, training: dict[str, Any],
+                      labels: dict[str, Any]) -> dict[str, Any] | None:
     """Phase 3b: the learned gate against gates trained on one-parameter variants of the frame labels
-    (`label_sensitivity`), written to OUT/labels/sensitivity.{json,md}; None when no gate was learnt."""
+    (`label_sensitivity`), written to OUT/labels/sensitivity.{json,md}; None when no gate was learnt. Like the
+    gate, a measurement made on the same labels and inputs with the same recipe is kept (a resumed run does not
+    train the 14 variants again)."""
     from bluevla.clients.sim.results import write_json
     from bluevla.models.toolkit.gate_train import TrainConfig
     from bluevla.models.toolkit.label_sensitivity import markdown, sensitivity
@@ -289,9 +292,16 @@ def label_sensitivity(cfg: LoopConfig, manifest: Path, training: dict[str, Any])
 
     if training["status"] != "trained":
         return None
+    path = Path(cfg.out) / "labels" / "sensitivity.json"
+    made_from = {"labels_sha256": labels["labels_sha256"], "hidden_sha256": labels["hidden_sha256"],
+                 "tau": cfg.tau, "epochs": cfg.epochs, "threshold": cfg.threshold}
+    if path.is_file():
+        kept = json.loads(path.read_text())
+        if kept.get("made_from") == made_from:
+            return kept
     report = sensitivity(manifest, base=LabelConfig(tau=cfg.tau), train_config=TrainConfig(epochs=cfg.epochs, seed=0),
                          threshold=cfg.threshold)
-    path = Path(cfg.out) / "labels" / "sensitivity.json"
+    report["made_from"] = made_from
     write_json(path, report)
     path.with_suffix(".md").write_text(markdown(report))
     return report
@@ -461,7 +471,7 @@ def run_loop(cfg: LoopConfig, *, progress: bool = True) -> dict[str, Any]:
         training = train(cfg, frames, labels)
         bar.say("train: " + (f"{training['gate']} ({training['frames']} rows)" if training["status"] == "trained"
                              else f"not trained: {training['reason']}"))
-        sens = label_sensitivity(cfg, manifest, training)
+        sens = label_sensitivity(cfg, manifest, training, labels)
         if sens is not None:
             bar.say(f"labels: sensitivity of the learned gate over {len(sens['rows']) - 1} label variants → "
                     "labels/sensitivity.md")

@@ -103,3 +103,7 @@ def test_with_two_label_classes_the_learned_gate_is_trained_served_and_evaluated
     assert sens["rows"][0]["parameter"] == "default" and sens["rows"][0]["agreement"] == 1.0
     assert len(sens["rows"]) == 1 + 14 and (out / "labels" / "sensitivity.md").is_file()
     assert "- label sensitivity" in (out / "report.md").read_text()
+    # resumed on the same labels, the measurement is kept, not retrained
+    written = (out / "labels" / "sensitivity.json").stat().st_mtime_ns
+    _, again = _loop(out)
+    assert again["sensitivity"] == sens and (out / "labels" / "sensitivity.json").stat().st_mtime_ns == written
