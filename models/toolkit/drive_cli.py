@@ -1,4 +1,5 @@
-"""`bluevla train-backbone collect | train | eval-text`: expert data from the simulator, training, commentary check.
+"""`bluevla train-backbone collect | train | reproduce | eval-text`: expert data from the simulator, training, the
+shipped weights from scratch in one command, commentary check.
 
 Registration only; torch, highway-env and the toolkit modules are imported inside the handlers.
 """
@@ -63,6 +64,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--no-progress", dest="progress", action="store_false")
     t.set_defaults(func=_train)
 
+    r = sub.add_parser("reproduce", help="the shipped drive weights from scratch: collect the recipe's routes, train "
+                                         "from its seed, ship (here: 17-28 min collection, 45-63 min training)")
+    r.add_argument("--work", type=Path, required=True, metavar="DIR",
+                   help="shards (DIR/data, DIR/val; kept when already collected), loss log and summary")
+    r.add_argument("--out", type=Path, required=True, metavar="DIR", help="backbone directory to write")
+    r.add_argument("--workers", type=int, default=2, help="collection processes [2]")
+    r.add_argument("--steps", type=int, help="override the recipe's training steps (a quick try)")
+    r.add_argument("--scenarios", help="override the recipe's scenarios, comma-separated")
+    r.add_argument("--seeds", type=_seeds, help="override the recipe's training seeds")
+    r.add_argument("--no-progress", dest="progress", action="store_false")
+    r.set_defaults(func=_reproduce)
+
     e = sub.add_parser("eval-text", help="greedy commentary vs the expert's on held-out frames")
     e.add_argument("--data", type=Path, required=True, metavar="DIR", help="held-out shards")
     e.add_argument("--backbone", default="drive", help="preset or directory [drive]")
@@ -92,9 +105,30 @@ def _train(args: argparse.Namespace) -> int:
                     warmup_steps=args.warmup)
     summary = run_training(preset(args.backbone), args.data, args.val, args.out, c, log_path=args.log,
                            summary_path=args.json, progress=args.progress, init_dir=args.init)
+    return _print_summary(summary)
+
+
+def _print_summary(summary: dict) -> int:
     print(json.dumps({k: summary.get(k) for k in ("first", "last", "validation", "gate", "weights_mb",
                                                    "train_minutes")}, indent=2))
     return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from bluevla.models.config import preset
+    from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, reproduce
+
+    recipe = SHIPPED_RECIPE
+    if args.steps is not None:
+        recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, steps=args.steps))
+    if args.scenarios:
+        recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
+    if args.seeds:
+        recipe = dataclasses.replace(recipe, train_seeds=tuple(args.seeds))
+    summary = reproduce(preset("drive"), args.work, args.out, recipe, workers=args.workers, progress=args.progress)
+    return _print_summary(summary)
 
 
 def _eval_text(args: argparse.Namespace) -> int:

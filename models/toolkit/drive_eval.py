@@ -4,7 +4,8 @@ Token accuracy: position by position over the expert's tokens (EOS included), a 
 exact match: the decoded text equals the expert's; plus how many answers end with EOS and their length in tokens.
 Where the errors come from: the template (the text with its numbers masked, "Slowing down for the car ahead, #
 m away.") says which reason the model gave; `template_match` is the share of frames that give the expert's
-reason, with the token accuracy of those frames and of the others, and the commonest confusions.
+reason, with the token accuracy of those frames and of the others, the commonest confusions, and both measures per
+scenario.
 """
 
 from __future__ import annotations
@@ -65,7 +66,17 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
             "token_accuracy_template_match": _mean_where(acc, same, True),
             "token_accuracy_template_mismatch": _mean_where(acc, same, False),
             "confusions": [{"expert": e, "model": m, "frames": n} for (e, m), n in confusions.most_common(6)],
-            "examples": examples}
+            "by_scenario": _by_scenario(data.scenario[idx], acc, same), "examples": examples}
+
+
+def _by_scenario(scenarios: np.ndarray, acc: list[float], same: list[bool]) -> dict[str, dict[str, float]]:
+    """Token accuracy and the share of frames with the expert's reason, per scenario of the evaluated frames."""
+    out = {}
+    for name in sorted(set(map(str, scenarios))):
+        mask = [str(s) == name for s in scenarios]
+        out[name] = {"frames": int(sum(mask)), "token_accuracy": _mean_where(acc, mask, True),
+                     "template_match": _mean_where([float(x) for x in same], mask, True)}
+    return out
 
 
 def _mean_where(values: list[float], mask: list[bool], want: bool) -> float | None:

@@ -1,4 +1,5 @@
-"""From expert shards to a shippable backbone directory: train, save in fp16, calibrate its default gate.
+"""From expert shards to a shippable backbone directory: train, save in fp16, calibrate its default gate; and the
+recipe of the shipped `drive` weights, which `reproduce` runs from collection to the shipped directory.
 
 The directory (e.g. models/weights/drive/) holds what `load_backbone` reads — bluevla_backbone.json,
 model.safetensors (fp16 on disk, fp32 in memory), tokenizer.json — and default_gate.onnx/.json: BLUE's gate shape,
@@ -8,7 +9,9 @@ untrained, its threshold set so that 20 % of this backbone's own held-out simula
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +23,21 @@ from bluevla.models.toolkit.drive_data import load_shards
 from bluevla.models.toolkit.drive_train import Dataset, TrainConfig, make_dataset, train
 
 GATE_CALIBRATION_FRAMES = 96
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How the shipped `drive` weights are made (docs/drive_model.md): expert routes `episode = seed` of each
+    scenario for the training and held-out seeds, then one training from `train.seed`."""
+
+    scenarios: tuple[str, ...] = ("highway", "merge", "racetrack", "exit")
+    train_seeds: tuple[int, ...] = tuple(range(60))
+    val_seeds: tuple[int, ...] = (90, 91, 92, 93)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(
+        steps=2000, batch_size=16, lr=1e-3, warmup_steps=100, seed=0, log_every=25))
+
+
+SHIPPED_RECIPE = Recipe()
 
 
 def calibrate_shipped_gate(out_dir: Path, val: Dataset, n_frames: int = GATE_CALIBRATION_FRAMES) -> dict[str, Any]:
@@ -65,3 +83,36 @@ def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path
     if summary_path is not None:
         Path(summary_path).write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe = SHIPPED_RECIPE, *,
+              workers: int = 1, progress: bool = True) -> dict[str, Any]:
+    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (a folder whose collect.json
+    already lists the same scenarios and seeds is kept: a rerun after an interrupted training does not drive the
+    routes again), then train and ship into `out_dir`; the loss log and summary go to work_dir."""
+    from bluevla.models.toolkit.drive_data import collect
+
+    work_dir = Path(work_dir)
+    for name, seeds in (("val", recipe.val_seeds), ("data", recipe.train_seeds)):
+        folder = work_dir / name
+        if _collected(folder, recipe.scenarios, seeds):
+            continue
+        collect(list(recipe.scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress)
+    summary = run_training(cfg, work_dir / "data", work_dir / "val", out_dir, recipe.train,
+                           log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
+    summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train)}
+    (work_dir / "train.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...]) -> bool:
+    path = folder / "collect.json"
+    if not path.is_file():
+        return False
+    from bluevla.models.toolkit.drive_data import NoiseConfig
+
+    done = json.loads(path.read_text())
+    same = (done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
+            and sorted(done.get("scenarios", {})) == sorted(scenarios)
+            and done.get("seeds") == [min(seeds), max(seeds)])
+    return same and len(list(folder.glob("*.npz"))) == len(scenarios) * len(seeds)

@@ -1,21 +1,24 @@
-"""Backbone training on a tiny generated dataset: the packed pass matches inference, the loss falls, shards load."""
+"""Backbone training on a tiny generated dataset: the packed pass matches inference, the loss falls, shards load;
+and `train-backbone reproduce` end to end on one short highway route."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 import torch
 
-from bluevla.models.backbone import build_backbone
+from bluevla.models.backbone import build_backbone, load_backbone_dir
 from bluevla.models.config import DRIVE, LanguageConfig, VisionConfig
 from bluevla.models.default_gate import _NoGate
 from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.toolkit.drive_batch import layout, packed_forward
-from bluevla.models.toolkit.drive_data import ModelDriven, load_shards
-from bluevla.models.toolkit.drive_eval import template, token_accuracy
+from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
+from bluevla.models.toolkit.drive_eval import _by_scenario, template, token_accuracy
+from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Recipe, _collected, reproduce
 from bluevla.models.toolkit.drive_train import (
     Dataset,
     SampleMaker,
@@ -124,6 +127,12 @@ def test_token_accuracy_counts_missing_tokens_as_wrong():
     assert token_accuracy([1, 9], [1, 2, 3, 4]) == 0.25
 
 
+def test_commentary_accuracy_splits_by_scenario():
+    split = _by_scenario(np.array(["exit", "merge", "exit"]), [1.0, 0.5, 0.0], [True, True, False])
+    assert split == {"exit": {"frames": 2, "token_accuracy": 0.5, "template_match": 0.5},
+                     "merge": {"frames": 1, "token_accuracy": 0.5, "template_match": 1.0}}
+
+
 def test_a_commentarys_template_is_its_reason_whatever_the_numbers():
     assert template("Slowing down for the car ahead, 16 m away.") == template("Slowing down for the car ahead, 7 m "
                                                                              "away.") == "Slowing down for the car "\
@@ -184,3 +193,38 @@ def test_shards_of_several_folders_load_in_the_order_given(tmp_path):
     assert loaded["seed"].tolist() == [2, 2, 2, 1, 1, 1]
     with pytest.raises(FileNotFoundError, match="no .npz shards"):
         load_shards([tmp_path])
+
+
+def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path):
+    pytest.importorskip("highway_env")
+    recipe = Recipe(scenarios=("highway",), train_seeds=(0,), val_seeds=(90,),
+                    train=TrainConfig(steps=3, batch_size=4, lr=1e-3, warmup_steps=1, seed=0, log_every=1,
+                                      bf16_autocast=False))
+    work, out = tmp_path / "work", tmp_path / "drive"
+    summary = reproduce(SMALL, work, out, recipe, progress=False)
+    with np.load(work / "data" / "highway_s000.npz", allow_pickle=False) as shard:
+        assert shard["images"].shape[1:] == (*SMALL.camera_size, 3) and len(shard["text"]) > 20
+        assert all(str(t).startswith(("Keeping the lane at", "Slowing down for the", "Waiting for a gap"))
+                   for t in shard["text"])
+    assert (out / "model.safetensors").is_file() and (out / "default_gate.onnx").is_file()
+    load_backbone_dir(out)  # what was shipped loads back
+    logged = [json.loads(line) for line in (work / "train_log.jsonl").read_text().splitlines()]
+    assert len(logged) >= 3 and all(np.isfinite(row["loss"]) for row in logged)
+    written = json.loads((work / "train.json").read_text())
+    assert written["recipe"]["train_seeds"] == [0] and written["recipe"]["train"]["steps"] == 3
+    assert summary["gate"]["frames"] > 0
+    # a rerun keeps what is collected (same scenarios, seeds and noise) and drives again otherwise
+    assert _collected(work / "data", recipe.scenarios, recipe.train_seeds)
+    assert not _collected(work / "data", recipe.scenarios, (0, 1))
+    assert not _collected(work / "val", ("merge",), recipe.val_seeds)
+
+
+def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seeds():
+    from pathlib import Path
+
+    shipped = json.loads((Path(__file__).parents[4] / "reports" / "drive_train.json").read_text())["config"]
+    recipe = dataclasses.asdict(SHIPPED_RECIPE.train)
+    assert recipe.pop("bf16_autocast") is None and shipped.pop("bf16_autocast") is False  # auto: off on AVX2
+    assert recipe == shipped
+    assert not set(SHIPPED_RECIPE.train_seeds) & set(SHIPPED_RECIPE.val_seeds)
+    assert max(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) < EVAL_SEED_FLOOR
