@@ -19,7 +19,7 @@ import numpy as np
 
 from bluevla.models.backbone import load_backbone_dir, save_backbone
 from bluevla.models.config import BackboneConfig
-from bluevla.models.toolkit.drive_data import load_shards
+from bluevla.models.toolkit.drive_data import NoiseConfig, collect, load_shards
 from bluevla.models.toolkit.drive_train import Dataset, TrainConfig, make_dataset, train
 
 GATE_CALIBRATION_FRAMES = 96
@@ -90,12 +90,10 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
     """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (a folder whose collect.json
     already lists the same scenarios and seeds is kept: a rerun after an interrupted training does not drive the
     routes again), then train and ship into `out_dir`; the loss log and summary go to work_dir."""
-    from bluevla.models.toolkit.drive_data import collect
-
     work_dir = Path(work_dir)
     for name, seeds in (("val", recipe.val_seeds), ("data", recipe.train_seeds)):
         folder = work_dir / name
-        if _collected(folder, recipe.scenarios, seeds):
+        if _collected(folder, recipe.scenarios, seeds, cfg.camera_size):
             continue
         collect(list(recipe.scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress)
     summary = run_training(cfg, work_dir / "data", work_dir / "val", out_dir, recipe.train,
@@ -105,14 +103,13 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
     return summary
 
 
-def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...]) -> bool:
+def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...], camera_hw: tuple[int, int]) -> bool:
+    """Whether `folder` holds a finished expert collection (collect.json is written last) of exactly these routes,
+    at this camera size and the default perturbation noise."""
     path = folder / "collect.json"
     if not path.is_file():
         return False
-    from bluevla.models.toolkit.drive_data import NoiseConfig
-
     done = json.loads(path.read_text())
     same = (done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
-            and sorted(done.get("scenarios", {})) == sorted(scenarios)
-            and done.get("seeds") == [min(seeds), max(seeds)])
-    return same and len(list(folder.glob("*.npz"))) == len(scenarios) * len(seeds)
+            and done.get("camera_hw") == list(camera_hw))
+    return same and all((folder / f"{s}_s{seed:03d}.npz").is_file() for s in scenarios for seed in seeds)

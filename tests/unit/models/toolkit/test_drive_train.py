@@ -213,10 +213,12 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     written = json.loads((work / "train.json").read_text())
     assert written["recipe"]["train_seeds"] == [0] and written["recipe"]["train"]["steps"] == 3
     assert summary["gate"]["frames"] > 0
-    # a rerun keeps what is collected (same scenarios, seeds and noise) and drives again otherwise
-    assert _collected(work / "data", recipe.scenarios, recipe.train_seeds)
-    assert not _collected(work / "data", recipe.scenarios, (0, 1))
-    assert not _collected(work / "val", ("merge",), recipe.val_seeds)
+    # a rerun keeps what is collected (the same routes, camera and noise) and drives again otherwise
+    hw = SMALL.camera_size
+    assert _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw)
+    assert not _collected(work / "data", recipe.scenarios, (0, 1), hw)  # seed 1 was never driven
+    assert not _collected(work / "val", ("merge",), recipe.val_seeds, hw)
+    assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, (64, 128))  # another camera
 
 
 def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seeds():
