@@ -16,8 +16,9 @@ import numpy as np
 from bluevla.clients.sim.episode import run_episode
 from bluevla.clients.sim.expert import Expert
 from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
+from bluevla.models.config import preset
 
-HW = (192, 384)  # the drive preset's camera (height, width)
+HW = preset("drive").camera_size  # (height, width) of the frames bluevla sim sends the drive preset
 
 
 def view_ahead(psi: float, width_m: float, height_m: float, cx: float, cy: float) -> float:

@@ -111,6 +111,11 @@ def _driving_policy(backbone: str) -> Any:
     return _POLICIES[backbone]
 
 
+def shard_name(scenario: str, seed: int) -> str:
+    """The file one collected route is written to (and looked for)."""
+    return f"{scenario}_s{seed:03d}.npz"
+
+
 def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, int], noise: dict[str, Any],
                 driver: str | None = None) -> dict:
     """Drive route `episode = seed` of `scenario` with traffic `seed`; write its shard; return a summary row.
@@ -135,7 +140,7 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
     finally:
         env.close()
     rows = agent.rows
-    path = Path(out_dir) / f"{scenario}_s{seed:03d}.npz"
+    path = Path(out_dir) / shard_name(scenario, seed)
     np.savez_compressed(
         path, images=np.stack([r["image"] for r in rows]),
         speed=np.array([r["speed"] for r in rows], np.float32),

@@ -19,7 +19,7 @@ import numpy as np
 
 from bluevla.models.backbone import load_backbone_dir, save_backbone
 from bluevla.models.config import BackboneConfig
-from bluevla.models.toolkit.drive_data import NoiseConfig, collect, load_shards
+from bluevla.models.toolkit.drive_data import NoiseConfig, collect, load_shards, shard_name
 from bluevla.models.toolkit.drive_train import Dataset, TrainConfig, make_dataset, train
 
 GATE_CALIBRATION_FRAMES = 96
@@ -87,9 +87,9 @@ def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path
 
 def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe = SHIPPED_RECIPE, *,
               workers: int = 1, progress: bool = True) -> dict[str, Any]:
-    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (a folder whose collect.json
-    already lists the same scenarios and seeds is kept: a rerun after an interrupted training does not drive the
-    routes again), then train and ship into `out_dir`; the loss log and summary go to work_dir."""
+    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (a finished collection of the
+    same routes, camera size and noise is kept: a rerun after an interrupted training does not drive the routes
+    again), then train and ship into `out_dir`; the loss log and summary go to work_dir."""
     work_dir = Path(work_dir)
     for name, seeds in (("val", recipe.val_seeds), ("data", recipe.train_seeds)):
         folder = work_dir / name
@@ -112,4 +112,4 @@ def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...],
     done = json.loads(path.read_text())
     same = (done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
             and done.get("camera_hw") == list(camera_hw))
-    return same and all((folder / f"{s}_s{seed:03d}.npz").is_file() for s in scenarios for seed in seeds)
+    return same and all((folder / shard_name(s, seed)).is_file() for s in scenarios for seed in seeds)
