@@ -17,7 +17,7 @@ COMMAND_MODULES = (
     "bluevla.models.toolkit.gate_cli",  # gate import-blue | train | sensitivity | export | calibrate
     "bluevla.models.toolkit.analyze_cli",  # analyze results | impact
     "bluevla.models.toolkit.convert_cli",  # convert simlingo
-    "bluevla.models.toolkit.drive_cli",  # train-backbone collect | train | eval-text
+    "bluevla.models.toolkit.drive_cli",  # train-backbone collect | train | reproduce | eval-text
     "bluevla.models.toolkit.loop_cli",  # loop
     "bluevla.clients.sim.cli",  # sim
     "bluevla.clients.loadtest.cli",  # loadtest
