@@ -11,6 +11,8 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from bluevla.clients.protocol import CAMERA_VIEWS
+
 
 @dataclass(frozen=True)
 class VisionConfig:
@@ -48,6 +50,9 @@ class BackboneConfig:
     downsample_ratio: float = 0.5  # pixel shuffle: 1024 patches → 256 tokens per tile, 4× channels
     camera_size: tuple[int, int] = (512, 1024)  # (H, W) of the camera frame the backbone expects (/v1/info)
     tile_grid: tuple[int, int] = (2, 1)  # (cols, rows) of tiles for `camera_size`; other aspects: see preprocess
+    # the simulator view the weights were trained on, so `bluevla sim` sends it (/v1/info; clients/sim/camera.py):
+    # world (highway-env's world-aligned render) | ego_forward (turns with the car, heading to the right)
+    camera_view: str = "world"
     crop_bottom_fraction: float = 4.8 / 16  # rows cut from the bottom of the camera image
     # JPEG round-trip at this quality for camera frames that do not arrive as JPEG (SimLingo's agent does it with
     # OpenCV's default 95, "because the training data was saved as jpg"); None: the pixels as they come
@@ -59,6 +64,10 @@ class BackboneConfig:
     head_out_bias: bool = True  # SimLingo's route and speed heads end in Linear(…, 2, bias=False): False there
     tokenizer: str = "general"  # the corpus its BPE merges are learnt on: general | drive (models/tokenizer.py)
     seed: int = 0  # weights are a function of (config, seed)
+
+    def __post_init__(self) -> None:
+        if self.camera_view not in CAMERA_VIEWS:
+            raise ValueError(f"backbone config: camera_view {self.camera_view!r} is not one of {list(CAMERA_VIEWS)}")
 
     @property
     def tokens_per_tile(self) -> int:
@@ -128,6 +137,7 @@ DRIVE = BackboneConfig(
         head_dim=64, max_position_embeddings=2048,
     ),
     camera_size=(192, 384),
+    camera_view="ego_forward",
     crop_bottom_fraction=0.0,
     tokenizer="drive",
 )

@@ -263,6 +263,7 @@ class Policy:
                       "intermediate_size": cfg.language.intermediate_size},
             num_image_tokens=self.num_image_tokens,  # for a frame of cfg.camera_size
             image_size=tuple(cfg.camera_size),
+            camera_view=cfg.camera_view,
             max_new_tokens=self.max_new_tokens,
             gate=self.gate.info(),
             version=__version__,

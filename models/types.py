@@ -155,6 +155,7 @@ class ModelInfo:
     gate: GateInfo
     version: str
     dtype: str = "float32"  # the backbone's weights and activations
+    camera_view: str = "world"  # the simulator view it was trained on (BackboneConfig.camera_view)
 
     @property
     def threshold(self) -> float:

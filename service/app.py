@@ -61,6 +61,7 @@ class ServiceState:
         info = self.worker.info
         return ServerMetadata(
             version=info.version, backbone=info.backbone, image_size=list(info.image_size),
+            camera_view=info.camera_view,
             hidden_size=info.hidden_size, num_image_tokens=info.num_image_tokens, gate_kind=info.gate.kind,
             gate_sha256=info.gate.sha256, gate_untrained=info.gate.untrained, threshold=info.threshold,
             max_body_bytes=self.settings.max_body_bytes, max_image_pixels=self.settings.max_image_pixels,

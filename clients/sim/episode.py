@@ -25,6 +25,7 @@ import numpy as np
 from bluevla.clients.controller import Control, PIDController
 from bluevla.clients.geometry import ego_to_world, world_to_ego
 from bluevla.clients.protocol import branch_name
+from bluevla.clients.sim.camera import Camera
 from bluevla.clients.sim.results import STATUS_AGENT_CRASHED, STATUS_COMPLETED, RouteResult
 from bluevla.clients.sim.route import target_points
 from bluevla.clients.sim.rules import EgoSample, RouteMonitor, Rules
@@ -104,21 +105,6 @@ def collision_party(env: Any) -> tuple[str, str, int] | None:
     return None if best is None else best[1]
 
 
-def fit_frame(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """(h, w, 3) → (H, W, 3): nearest-neighbour scale to fit, then centre on black. Unchanged when sizes match."""
-    if frame.shape[:2] == tuple(hw):
-        return frame
-    h, w = frame.shape[:2]
-    scale = min(hw[0] / h, hw[1] / w)
-    nh, nw = max(int(h * scale), 1), max(int(w * scale), 1)
-    rows = np.minimum((np.arange(nh) / scale).astype(int), h - 1)
-    cols = np.minimum((np.arange(nw) / scale).astype(int), w - 1)
-    out = np.zeros((*hw, 3), dtype=np.uint8)
-    top, left = (hw[0] - nh) // 2, (hw[1] - nw) // 2
-    out[top:top + nh, left:left + nw] = frame[rows][:, cols]
-    return out
-
-
 def controller_inputs(route_world: np.ndarray, speed_world: np.ndarray, xy: np.ndarray, heading: float
                       ) -> tuple[np.ndarray, np.ndarray]:
     """A prediction held in world coordinates (k, 2) → the current ego frame, for the controller of this tick.
@@ -139,16 +125,18 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
                 record: bool = False, rules: Rules | None = None, video: bool = False,
                 on_step: Callable[[StepLog], None] | None = None,
                 on_start: Callable[[Any, RoutePlan], None] | None = None, render: bool = True,
-                control_ticks: int = 1) -> EpisodeOutput:
+                control_ticks: int = 1, camera_view: str = "world") -> EpisodeOutput:
     """Drive one route. `infer(observation dict) -> reply dict` is the service call (a policy client's infer), asked
     every decision (POLICY_HZ); the controller acts every `control_ticks` physics ticks (SIMULATION_HZ; 1, as
     SimLingo's agent controls every tick; POLICY ticks reproduce a controller run once per decision).
 
     `on_start(unwrapped env, plan)` runs after the reset, for a privileged agent that reads the true state;
     `render=False` sends no image (`image` is None), for agents that need none: rendering is most of a step's cost.
+    `camera_view` must be the one `env` was configured for (scenarios.env_config).
     """
     from bluevla.clients.sim.scenarios import reset_seed
 
+    camera = Camera(tuple(camera_hw), camera_view)
     started = time.perf_counter()
     env.reset(seed=reset_seed(seed, episode))
     u = env.unwrapped
@@ -171,7 +159,7 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         step_started = time.perf_counter()
         ego = u.vehicle
         xy, heading, speed = ego.position.copy(), float(ego.heading), max(float(ego.speed), 0.0)
-        image = fit_frame(env.render(), camera_hw) if (render or video) else None
+        image = camera.frame(env.render(), heading) if (render or video) else None
         tps = target_points(route, monitor.progress.station, xy, heading)
         obs = {"image": image if render else None, "speed": speed, "target_points": tps, "mode": mode,
                "route_id": route_id, "frame": frame, "seed": seed, "record": True if record else None,

@@ -131,6 +131,7 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
     info = {"backbone": s.policy} if local else service_info(s.url, s.ready_timeout_s)
     image_size = info.get("image_size") or list(CAMERA_HW)
     camera_hw = (int(image_size[0]), int(image_size[1]))
+    camera_view = info.get("camera_view") or "world"  # the view the backbone was trained on
     if s.record and not (info.get("service") or {}).get("recording"):
         raise ValueError(f"--record: the service at {s.url} was started without --record DIR; "
                          "nothing would be recorded")
@@ -146,7 +147,8 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
             for k in range(s.episodes):
                 episode = s.first_episode + k
                 rid = route_id(s.scenario, episode)
-                env = make_env(scenario, env_config(scenario, episode, camera_hw, duration_s=1e6))
+                env = make_env(scenario, env_config(scenario, episode, camera_hw, duration_s=1e6,
+                                                           camera_view=camera_view))
                 try:
                     def on_step(log: Any, episode: int = episode) -> None:
                         bar.set_postfix(route=episode, frame=log.frame, v=f"{log.speed:.1f}",
@@ -157,7 +159,8 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
                                          infer=policy.infer, camera_hw=camera_hw, max_steps=s.max_steps,
                                          record=s.record, video=s.video is not None and k == 0,
                                          on_step=on_step if progress else None,
-                                         on_start=policy.begin if local else None, render=not local)
+                                         on_start=policy.begin if local else None, render=not local,
+                                         camera_view=camera_view)
                 finally:
                     env.close()
                 policy.reset()
@@ -189,7 +192,7 @@ def run(s: SimSettings, *, progress: bool = True) -> dict[str, Any]:
     language = sum(st.language for st in steps_all)
     summary = {
         "scenario": s.scenario, "policy": s.policy, "mode": s.mode, "seed": s.seed, "episodes": s.episodes,
-        "url": s.url,
+        "url": s.url, "camera_view": camera_view if not local else None,
         "protocol": s.protocol, "backbone": info.get("backbone"), "gate_kind": info.get("gate_kind"),
         "threshold": info.get("threshold"), "frames": len(steps_all), "language_frames": language,
         "activation_ratio": language / len(steps_all) if steps_all else 0.0,

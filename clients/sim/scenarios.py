@@ -257,13 +257,15 @@ def reset_seed(seed: int, episode: int) -> int:
     return int(seed) * 1000 + int(episode)
 
 
-def env_config(scenario: Scenario, episode: int, camera_hw: tuple[int, int], duration_s: float) -> dict[str, Any]:
-    """The full config for one episode: continuous control, offscreen ego-centred rendering at the camera size."""
+def env_config(scenario: Scenario, episode: int, camera_hw: tuple[int, int], duration_s: float,
+               camera_view: str = "world") -> dict[str, Any]:
+    """The full config for one episode: continuous control, offscreen ego-centred rendering for the camera (its
+    size and view: clients/sim/camera.py)."""
+    from bluevla.clients.sim.camera import Camera
+
     config = {
         "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True},
         "offscreen_rendering": True,  # never SDL_VIDEODRIVER=dummy: highway-env then draws black frames
-        "screen_height": int(camera_hw[0]),
-        "screen_width": int(camera_hw[1]),
         "simulation_frequency": SIMULATION_HZ,
         # One env.step per physics tick, so the controller acts every tick on the latest prediction (episode.py):
         # highway-env would otherwise hold one action for simulation/policy ticks. The model is still asked at
@@ -274,6 +276,7 @@ def env_config(scenario: Scenario, episode: int, camera_hw: tuple[int, int], dur
     }
     config.update(scenario.config)
     config.update(scenario.episode_config(episode))
+    config.update(Camera(camera_hw, camera_view).env_config())  # the view's scale overrides the scenario's
     return config
 
 

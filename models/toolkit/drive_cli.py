@@ -38,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--scenarios", default="highway,merge,racetrack", help="comma-separated [highway,merge,racetrack]")
     c.add_argument("--seeds", type=_seeds, default=_seeds("0-17"),
                    help="traffic seeds, e.g. 0-17 or 90,91 (each drives route episode = seed); < 1000 [0-17]")
-    c.add_argument("--backbone", default="drive", help="preset whose camera size is rendered [drive]")
+    c.add_argument("--backbone", default="drive", help="preset whose camera size and view are rendered [drive]")
     c.add_argument("--workers", type=int, default=1, help="processes [1]")
     c.add_argument("--driver", metavar="BACKBONE",
                    help="DAgger: this trained backbone (preset or directory) drives, the expert labels [the expert "
@@ -89,10 +89,11 @@ def _collect(args: argparse.Namespace) -> int:
     from bluevla.models.config import preset
     from bluevla.models.toolkit.drive_data import collect
 
-    hw = preset(args.backbone).camera_size
-    summary = collect(args.scenarios.split(","), args.seeds, args.out, hw, workers=args.workers,
-                      driver=args.driver, progress=args.progress)
-    print(json.dumps({k: summary[k] for k in ("camera_hw", "seeds", "driver", "frames", "scenarios")}, indent=2))
+    cfg = preset(args.backbone)
+    summary = collect(args.scenarios.split(","), args.seeds, args.out, cfg.camera_size, workers=args.workers,
+                      driver=args.driver, progress=args.progress, camera_view=cfg.camera_view)
+    keys = ("camera_hw", "camera_view", "seeds", "driver", "frames", "scenarios")
+    print(json.dumps({k: summary[k] for k in keys}, indent=2))
     return 0
 
 

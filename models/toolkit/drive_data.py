@@ -117,9 +117,10 @@ def shard_name(scenario: str, seed: int) -> str:
 
 
 def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, int], noise: dict[str, Any],
-                driver: str | None = None) -> dict:
+                driver: str | None = None, camera_view: str = "world") -> dict:
     """Drive route `episode = seed` of `scenario` with traffic `seed`; write its shard; return a summary row.
-    `driver`: a backbone (preset or directory) that drives while the expert labels (DAgger); None: the expert."""
+    `driver`: a backbone (preset or directory) that drives while the expert labels (DAgger); None: the expert.
+    `camera_view`: the frames' view (clients/sim/camera.py), the backbone's `camera_view`."""
     from bluevla.clients.sim.episode import run_episode
     from bluevla.clients.sim.expert import Expert
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
@@ -133,10 +134,11 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
                                 np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
     else:
         agent = ModelDriven(Expert(), _driving_policy(driver))
-    env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6))
+    env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6, camera_view=camera_view))
     try:
         out = run_episode(env, sc, episode, seed=seed, mode="direct", route_id=route_id(scenario, episode),
-                          infer=agent.infer, camera_hw=camera_hw, on_start=agent.begin, render=True)
+                          infer=agent.infer, camera_hw=camera_hw, on_start=agent.begin, render=True,
+                          camera_view=camera_view)
     finally:
         env.close()
     rows = agent.rows
@@ -149,14 +151,15 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
         speed_wps=np.stack([r["speed_wps"] for r in rows]).astype(np.float32),
         text=np.array([r["text"] for r in rows], dtype="<U96"),
         perturbed=np.array([r["perturbed"] for r in rows]), frame=np.array([r["frame"] for r in rows], np.int32),
-        scenario=np.array(scenario), seed=np.array(seed), status=np.array(out.result.status))
+        scenario=np.array(scenario), seed=np.array(seed), status=np.array(out.result.status),
+        camera_view=np.array(camera_view))
     return {"scenario": scenario, "seed": seed, "frames": len(rows), "status": out.result.status,
             "perturbed": int(sum(r["perturbed"] for r in rows)), "shard": path.name}
 
 
 def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,
             workers: int = 1, noise: NoiseConfig | None = None, driver: str | None = None,
-            progress: bool = True) -> dict[str, Any]:
+            progress: bool = True, camera_view: str = "world") -> dict[str, Any]:
     """All (scenario, seed) jobs, `workers` processes at a time; writes `out_dir/collect.json` and returns it.
     `driver`: see `collect_job` (DAgger with a trained backbone at the wheel)."""
     from concurrent.futures import ProcessPoolExecutor
@@ -171,7 +174,7 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), unit="route", desc="collect", disable=not progress)
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d, driver)
+        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d, driver, camera_view)
                    for s, seed in jobs]
         for f in futures:
             rows.append(f.result())
@@ -182,20 +185,26 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
                        "frames": sum(r["frames"] for r in rows if r["scenario"] == s),
                        "completed": sum(r["scenario"] == s and r["status"] == "Completed" for r in rows)}
                    for s in scenarios}
-    summary = {"camera_hw": list(camera_hw), "seeds": [min(seeds), max(seeds)], "driver": driver or "expert",
+    summary = {"camera_hw": list(camera_hw), "camera_view": camera_view, "seeds": [min(seeds), max(seeds)],
+               "driver": driver or "expert",
                "noise": noise_d if driver is None else None,
                "frames": sum(r["frames"] for r in rows), "scenarios": by_scenario, "jobs": rows}
     (out_dir / "collect.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def load_shards(data_dir: str | Path | list[str | Path]) -> dict[str, np.ndarray]:
+def load_shards(data_dir: str | Path | list[str | Path], camera_view: str | None = None) -> dict[str, np.ndarray]:
     """All shards of a folder (or of several, in the order given) concatenated, each folder's sorted by name, so
-    the order is fixed; `scenario` per row added."""
+    the order is fixed; `scenario` per row added. `camera_view`: refuse a shard rendered in another view (a shard
+    from before views were recorded is `world`)."""
     dirs = data_dir if isinstance(data_dir, list) else [data_dir]
     arrays: dict[str, list[np.ndarray]] = {}
     for path in [p for d in dirs for p in sorted(Path(d).glob("*.npz"))]:
         with np.load(path, allow_pickle=False) as z:
+            view = str(z["camera_view"]) if "camera_view" in z.files else "world"
+            if camera_view is not None and view != camera_view:
+                raise ValueError(f"{path}: frames rendered in the {view!r} camera view, the backbone expects "
+                                 f"{camera_view!r}: collect them again with this backbone")
             n = len(z["speed"])
             for key in ("images", "speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
                 arrays.setdefault(key, []).append(z[key])

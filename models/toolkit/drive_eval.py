@@ -38,7 +38,7 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
 
     policy = load_policy(str(backbone), gate_kind="never")
     tok, eos = policy.model.tokenizer, policy.model.eos_token_id
-    data = make_dataset(load_shards(data_dir))
+    data = make_dataset(load_shards(data_dir, policy.model.cfg.camera_view))
     idx = np.linspace(0, len(data) - 1, min(n_frames, len(data))).astype(int)
     acc, exact, ends, lengths, examples, same = [], [], [], [], [], []
     confusions: Counter[tuple[str, str]] = Counter()

@@ -63,9 +63,9 @@ def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path
     """Train on `data_dir`'s shards (one folder or several; held out: `val_dir`'s, or seeds >= c.val_seeds_from),
     ship into `out_dir`. `init_dir`: a backbone directory to go on from (a DAgger round) instead of fresh weights."""
     init = load_backbone_dir(init_dir) if init_dir is not None else None  # fp16 on disk, fp32 in memory
-    data = make_dataset(load_shards(data_dir))
+    data = make_dataset(load_shards(data_dir, cfg.camera_view))
     if val_dir is not None:
-        train_set, val = data, make_dataset(load_shards(val_dir))
+        train_set, val = data, make_dataset(load_shards(val_dir, cfg.camera_view))
     else:
         from bluevla.models.toolkit.drive_train import split
 
@@ -93,9 +93,10 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
     work_dir = Path(work_dir)
     for name, seeds in (("val", recipe.val_seeds), ("data", recipe.train_seeds)):
         folder = work_dir / name
-        if _collected(folder, recipe.scenarios, seeds, cfg.camera_size):
+        if _collected(folder, recipe.scenarios, seeds, cfg.camera_size, cfg.camera_view):
             continue
-        collect(list(recipe.scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress)
+        collect(list(recipe.scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress,
+                camera_view=cfg.camera_view)
     summary = run_training(cfg, work_dir / "data", work_dir / "val", out_dir, recipe.train,
                            log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
     summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train)}
@@ -103,13 +104,14 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
     return summary
 
 
-def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...], camera_hw: tuple[int, int]) -> bool:
+def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...], camera_hw: tuple[int, int],
+               camera_view: str) -> bool:
     """Whether `folder` holds a finished expert collection (collect.json is written last) of exactly these routes,
-    at this camera size and the default perturbation noise."""
+    at this camera size and view and the default perturbation noise."""
     path = folder / "collect.json"
     if not path.is_file():
         return False
     done = json.loads(path.read_text())
     same = (done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
-            and done.get("camera_hw") == list(camera_hw))
+            and done.get("camera_hw") == list(camera_hw) and done.get("camera_view", "world") == camera_view)
     return same and all((folder / shard_name(s, seed)).is_file() for s in scenarios for seed in seeds)

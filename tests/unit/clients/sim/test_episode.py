@@ -11,7 +11,8 @@ pytest.importorskip("highway_env")
 
 from bluevla.clients.controller import Control  # noqa: E402
 from bluevla.clients.geometry import world_to_ego  # noqa: E402
-from bluevla.clients.sim.episode import control_to_action, fit_frame, run_episode  # noqa: E402
+from bluevla.clients.sim.camera import fit_frame  # noqa: E402
+from bluevla.clients.sim.episode import control_to_action, run_episode  # noqa: E402
 from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env, route_id  # noqa: E402
 
 CAMERA = (512, 1024)  # (H, W) SimLingo's front camera

@@ -214,11 +214,16 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert written["recipe"]["train_seeds"] == [0] and written["recipe"]["train"]["steps"] == 3
     assert summary["gate"]["frames"] > 0
     # a rerun keeps what is collected (the same routes, camera and noise) and drives again otherwise
-    hw = SMALL.camera_size
-    assert _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw)
-    assert not _collected(work / "data", recipe.scenarios, (0, 1), hw)  # seed 1 was never driven
-    assert not _collected(work / "val", ("merge",), recipe.val_seeds, hw)
-    assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, (64, 128))  # another camera
+    hw, view = SMALL.camera_size, SMALL.camera_view
+    assert _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw, view)
+    assert not _collected(work / "data", recipe.scenarios, (0, 1), hw, view)  # seed 1 was never driven
+    assert not _collected(work / "val", ("merge",), recipe.val_seeds, hw, view)
+    assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, (64, 128), view)  # another camera
+    assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw, "world")  # another view
+    # shards rendered in one view are refused by a backbone that expects another
+    assert str(load_shards(work / "data", "ego_forward")["text"][0])
+    with pytest.raises(ValueError, match="camera view"):
+        load_shards(work / "data", "world")
 
 
 def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seeds():

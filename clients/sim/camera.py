@@ -1,0 +1,103 @@
+"""The camera `bluevla sim` sends: what part of highway-env's top-down render becomes the frame.
+
+Two views, named by the backbone's config (`camera_view`, reported by /v1/info, so the client sends what the model
+was trained on):
+- `world`: highway-env's own render at the camera size, world-aligned around the ego with each scenario's scale and
+  centring (racetrack 5.5 px/m with the ego centred, so at 384×192 only 17.5 m ahead on a track section that runs
+  up the frame). Kept for the random presets and models trained on it.
+- `ego_forward`: the view turns with the car: heading to the right, the ego at EGO_COLUMN of the width, one scale
+  for every scenario (FORWARD_M metres ahead of the ego fit in the frame, the distance the expert's commentary
+  looks ahead). highway-env cannot rotate its view, so a square canvas centred on the ego, large enough to hold the
+  frame at any heading, is rendered and resampled (bilinear, pure numpy) into the camera size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bluevla.clients.protocol import CAMERA_VIEWS
+
+EGO_COLUMN = 0.2  # the ego's column, as a fraction of the frame width (ego_forward)
+FORWARD_M = 64.0  # metres of road ahead of the ego in the frame (ego_forward)
+
+
+def check_view(view: str) -> str:
+    if view not in CAMERA_VIEWS:
+        raise ValueError(f"camera_view: unknown view {view!r}; choose one of {', '.join(CAMERA_VIEWS)}")
+    return view
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A view and the frame size (H, W) it produces."""
+
+    hw: tuple[int, int]
+    view: str = "world"
+
+    def __post_init__(self) -> None:
+        check_view(self.view)
+
+    @property
+    def scale(self) -> float:
+        """Pixels per metre of the ego_forward frame."""
+        return (1.0 - EGO_COLUMN) * self.hw[1] / FORWARD_M
+
+    @property
+    def canvas(self) -> int:
+        """Side of the square render that holds the ego_forward frame at any heading (the farthest corner's
+        distance from the ego, twice)."""
+        h, w = self.hw
+        reach = math.hypot(max(EGO_COLUMN, 1.0 - EGO_COLUMN) * w, h / 2.0)
+        return int(math.ceil(2.0 * reach)) + 2
+
+    def env_config(self) -> dict[str, Any]:
+        """The render keys of highway-env's config; they override the scenario's own scale and centring."""
+        if self.view == "world":
+            return {"screen_height": int(self.hw[0]), "screen_width": int(self.hw[1])}
+        side = self.canvas
+        return {"screen_height": side, "screen_width": side, "scaling": self.scale,
+                "centering_position": [0.5, 0.5]}
+
+    def frame(self, render: np.ndarray, heading: float) -> np.ndarray:
+        """highway-env's render (h, w, 3) → the camera frame (H, W, 3) uint8."""
+        if self.view == "world":
+            return fit_frame(render, self.hw)
+        return forward_crop(render, heading, self.hw, EGO_COLUMN)
+
+
+def forward_crop(canvas: np.ndarray, heading: float, hw: tuple[int, int], ego_column: float) -> np.ndarray:
+    """Resample a render centred on the ego into an (H, W) frame whose +column axis is the ego's heading.
+
+    The frame point (X, Y) (continuous pixels) lies f = X − ego_column·W ahead of the ego and l = Y − H/2 to its
+    right; the render and the world both have y pointing down, so that point is ego + f·(cos θ, sin θ) +
+    l·(−sin θ, cos θ) in the canvas's (column, row). One affine resample in Pillow (bilinear); off the canvas is black.
+    """
+    from PIL import Image
+
+    h, w = hw
+    ch, cw = canvas.shape[:2]
+    cos, sin = math.cos(heading), math.sin(heading)
+    f0, l0 = ego_column * w, h / 2.0
+    affine = (cos, -sin, cw / 2.0 - f0 * cos + l0 * sin,
+              sin, cos, ch / 2.0 - f0 * sin - l0 * cos)
+    image = Image.fromarray(np.ascontiguousarray(canvas, dtype=np.uint8))
+    return np.asarray(image.transform((w, h), Image.Transform.AFFINE, affine, resample=Image.Resampling.BILINEAR))
+
+
+def fit_frame(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(h, w, 3) → (H, W, 3): nearest-neighbour scale to fit, then centre on black. Unchanged when sizes match."""
+    if frame.shape[:2] == tuple(hw):
+        return frame
+    h, w = frame.shape[:2]
+    scale = min(hw[0] / h, hw[1] / w)
+    nh, nw = max(int(h * scale), 1), max(int(w * scale), 1)
+    rows = np.minimum((np.arange(nh) / scale).astype(int), h - 1)
+    cols = np.minimum((np.arange(nw) / scale).astype(int), w - 1)
+    out = np.zeros((*hw, 3), dtype=np.uint8)
+    top, left = (hw[0] - nh) // 2, (hw[1] - nw) // 2
+    out[top:top + nh, left:left + nw] = frame[rows][:, cols]
+    return out

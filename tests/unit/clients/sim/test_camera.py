@@ -1,0 +1,103 @@
+"""The camera `bluevla sim` sends (clients/sim/camera.py): the ego_forward view turns with the car, keeps the ego at
+its column and shows the promised distance ahead; the world view is highway-env's own render."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bluevla.clients.sim.camera import EGO_COLUMN, FORWARD_M, Camera, forward_crop
+from bluevla.models.config import DRIVE, TINY, BackboneConfig
+
+HW = (192, 384)
+
+
+def _dot(canvas: np.ndarray, col: float, row: float, colour: tuple[int, int, int]) -> None:
+    """A 5 px square centred at the continuous point (col, row) (pixel i spans [i, i + 1)), to half a pixel."""
+    r, c = int(round(row - 0.5)), int(round(col - 0.5))
+    canvas[r - 2:r + 3, c - 2:c + 3] = colour
+
+
+def _centre(frame: np.ndarray, colour: tuple[int, int, int]) -> tuple[float, float]:
+    """Continuous (row, column) of the pixels of that colour."""
+    rows, cols = np.nonzero((np.abs(frame.astype(int) - colour).sum(axis=2) < 60))
+    assert len(rows), f"no {colour} pixels in the frame"
+    return float(rows.mean()) + 0.5, float(cols.mean()) + 0.5
+
+
+@pytest.mark.parametrize("heading", [0.0, 0.7, math.pi / 2, -2.4, math.pi])
+def test_forward_crop_puts_the_heading_to_the_right_and_the_right_side_down(heading):
+    cam = Camera(HW, "ego_forward")
+    side = cam.canvas
+    canvas = np.full((side, side, 3), 90, np.uint8)
+    ego = np.array([side / 2.0, side / 2.0])  # (column, row): highway-env centres the ego on the square render
+    ahead = np.array([math.cos(heading), math.sin(heading)])  # y down on the render as in the world
+    right = np.array([-math.sin(heading), math.cos(heading)])
+    _dot(canvas, *(ego + 60 * ahead), (255, 0, 0))  # 60 px ahead
+    _dot(canvas, *(ego + 40 * right), (0, 0, 255))  # 40 px to the right
+    _dot(canvas, *(ego - 50 * ahead), (0, 255, 0))  # 50 px behind
+    frame = cam.frame(canvas, heading)
+    assert frame.shape == (*HW, 3) and frame.dtype == np.uint8
+    ego_rc = np.array([HW[0] / 2.0, EGO_COLUMN * HW[1]])
+    np.testing.assert_allclose(_centre(frame, (255, 0, 0)), ego_rc + [0, 60], atol=1.5)
+    np.testing.assert_allclose(_centre(frame, (0, 0, 255)), ego_rc + [40, 0], atol=1.5)
+    np.testing.assert_allclose(_centre(frame, (0, 255, 0)), ego_rc + [0, -50], atol=1.5)
+
+
+def test_the_canvas_holds_the_frame_at_any_heading():
+    cam = Camera(HW, "ego_forward")
+    canvas = np.full((cam.canvas, cam.canvas, 3), 200, np.uint8)
+    for heading in np.linspace(-math.pi, math.pi, 13):
+        frame = cam.frame(canvas, float(heading))
+        assert frame.min() == 200, f"black corners at heading {heading:.2f}: the canvas is too small"
+
+
+def test_render_config_per_view():
+    world = Camera(HW, "world").env_config()
+    assert world == {"screen_height": 192, "screen_width": 384}
+    fwd = Camera(HW, "ego_forward").env_config()
+    assert fwd["screen_height"] == fwd["screen_width"] == Camera(HW, "ego_forward").canvas
+    assert fwd["centering_position"] == [0.5, 0.5]
+    assert fwd["scaling"] * FORWARD_M == pytest.approx((1 - EGO_COLUMN) * HW[1])  # FORWARD_M ahead fit exactly
+
+
+def test_unknown_views_are_refused_by_the_camera_and_the_backbone_config():
+    with pytest.raises(ValueError, match="camera_view"):
+        Camera(HW, "fisheye")
+    data = DRIVE.to_dict()
+    data["camera_view"] = "fisheye"
+    with pytest.raises(ValueError, match="camera_view"):
+        BackboneConfig.from_dict(data)
+    assert DRIVE.camera_view == "ego_forward" and TINY.camera_view == "world"
+
+
+def test_an_old_config_without_a_view_is_the_world_view():
+    data = DRIVE.to_dict()
+    del data["camera_view"]
+    assert BackboneConfig.from_dict(data).camera_view == "world"
+
+
+def test_highway_env_renders_the_ego_where_the_crop_expects_it():
+    """On a real render at a steep heading, the ego car lies at its column, centred, drawn lengthwise."""
+    pytest.importorskip("highway_env")
+    from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env
+
+    scenario = SCENARIOS["highway"]
+    env = make_env(scenario, env_config(scenario, 0, HW, duration_s=1e6, camera_view="ego_forward"))
+    try:
+        env.reset(seed=0)
+        ego = env.unwrapped.vehicle
+        ego.heading = 1.1  # turned well off the road's direction: the view must turn with it
+        env.unwrapped.road.vehicles[:] = [ego]  # alone, so the only car drawn is the ego
+        frame = Camera(HW, "ego_forward").frame(env.render(), ego.heading)
+    finally:
+        env.close()
+    car = np.abs(frame.astype(int) - (200, 200, 0)).sum(axis=2) < 80  # highway-env draws the ego in yellow
+    rows, cols = np.nonzero(car)
+    assert len(rows) > 50
+    assert abs(rows.mean() + 0.5 - HW[0] / 2) < 1.5 and abs(cols.mean() + 0.5 - EGO_COLUMN * HW[1]) < 1.5
+    scale = Camera(HW, "ego_forward").scale
+    assert np.ptp(cols) == pytest.approx(ego.LENGTH * scale, abs=3)  # lengthwise along the frame's columns
+    assert np.ptp(rows) <= ego.WIDTH * scale + 1 < np.ptp(cols)  # (the outline and the resample thin it)
