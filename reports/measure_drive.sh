@@ -4,13 +4,15 @@
 # shards 90-93), two scenarios at a time against the server (2 cores), then `bluevla analyze results`; the random
 # `tiny` preset in direct mode as the floor; commentary accuracy (eval-text) and bench-model latencies.
 # Run from the repository root with the venv's bin on PATH. Routes per scenario and mode: N_<mode>_<scenario>
-# (default N, 30); N_tiny routes per scenario for the random preset (default 5).
+# (default N, 30); N_tiny routes per scenario for the random preset (default 5); BACKBONE: the trained backbone to
+# serve (default the shipped `drive`; a directory to measure a candidate before shipping it).
 OUT=${OUT:-/tmp/drive_eval}
 PORT=${PORT:-8011}
 N=${N:-30}
 MODES=${MODES:-"direct language gate"}
 SCENARIOS=${SCENARIOS:-"highway merge racetrack exit"}
 VAL=${VAL:-runs/drive_val}
+BACKBONE=${BACKBONE:-drive}
 mkdir -p $OUT
 
 drive() {  # drive <mode> <label> <routes> <scenario>...: at most two sims at once against $PORT
@@ -32,11 +34,11 @@ drive() {  # drive <mode> <label> <routes> <scenario>...: at most two sims at on
 }
 
 serve() {  # serve <backbone>: start it on $PORT, set SERVER
-  bluevla serve --backbone $1 --port $PORT --log-level warning > $OUT/serve-$1.log 2>&1 &
+  bluevla serve --backbone $1 --port $PORT --log-level warning > $OUT/serve-$(basename $1).log 2>&1 &
   SERVER=$!
 }
 
-serve drive
+serve $BACKBONE
 trap 'kill $SERVER 2>/dev/null' EXIT
 for mode in $MODES; do
   drive $mode drive $N $SCENARIOS
@@ -49,5 +51,5 @@ if [ "${N_tiny:-5}" -gt 0 ]; then
   kill $SERVER; wait $SERVER 2>/dev/null
 fi
 
-[ -d "$VAL" ] && bluevla train-backbone eval-text --data $VAL --frames 200 --json $OUT/eval_text.json > /dev/null
-bluevla bench-model --backbone drive --frames 20 --warmup 3 --json $OUT/bench.json > /dev/null
+[ -d "$VAL" ] && bluevla train-backbone eval-text --backbone $BACKBONE --data $VAL --frames 200 --json $OUT/eval_text.json > /dev/null
+bluevla bench-model --backbone $BACKBONE --frames 20 --warmup 3 --json $OUT/bench.json > /dev/null

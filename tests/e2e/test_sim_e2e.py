@@ -9,6 +9,7 @@ import signal
 import subprocess
 from pathlib import Path
 
+import httpx
 import pytest
 
 from serve_support import BLUEVLA, serve_process
@@ -61,6 +62,8 @@ def test_sim_episodes_through_the_service_are_scored_and_recorded(served, tmp_pa
     assert (tmp_path / "ep.gif").stat().st_size > 1000
     summary = json.loads((http_out / "summary.json").read_text())
     assert summary["frames"] == STEPS and summary["activation_ratio"] == 0.0
+    info = httpx.get(f"{base}/v1/info", timeout=30, trust_env=False).json()
+    assert summary["camera_view"] == info["camera_view"]  # the view the served backbone was trained on
 
     run_manifest = json.loads((http_out / "manifest.json").read_text())
     assert run_manifest["runs"][0]["mode"] == "direct" and run_manifest["runs"][0]["results"] == "results.json"

@@ -13,6 +13,7 @@ def test_metadata_on_connect_matches_info(client):
         meta = P.unpackb(ws.receive_bytes())
     meta = P.ServerMetadata(**meta)  # every documented key is there, typed
     assert meta.backbone == info["backbone"] == "tiny" and meta.image_size == [512, 1024]
+    assert meta.camera_view == info["camera_view"] == "world"  # tiny's config: highway-env's own render
     assert meta.gate_sha256 == info["gate_sha256"] and len(meta.gate_sha256) == 64
     assert meta.threshold == info["threshold"] and meta.protocol_version == P.PROTOCOL_VERSION
 
