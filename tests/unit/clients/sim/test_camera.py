@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from bluevla.clients.sim.camera import EGO_COLUMN, FORWARD_M, Camera, forward_crop
+from bluevla.clients.sim.camera import EGO_COLUMN, FORWARD_M, Camera
 from bluevla.models.config import DRIVE, TINY, BackboneConfig
 
 HW = (192, 384)
@@ -22,7 +22,7 @@ def _dot(canvas: np.ndarray, col: float, row: float, colour: tuple[int, int, int
 
 def _centre(frame: np.ndarray, colour: tuple[int, int, int]) -> tuple[float, float]:
     """Continuous (row, column) of the pixels of that colour."""
-    rows, cols = np.nonzero((np.abs(frame.astype(int) - colour).sum(axis=2) < 60))
+    rows, cols = np.nonzero(np.abs(frame.astype(int) - colour).sum(axis=2) < 60)
     assert len(rows), f"no {colour} pixels in the frame"
     return float(rows.mean()) + 0.5, float(cols.mean()) + 0.5
 
