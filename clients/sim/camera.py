@@ -8,7 +8,7 @@ was trained on):
 - `ego_forward`: the view turns with the car: heading to the right, the ego at EGO_COLUMN of the width, one scale
   for every scenario (FORWARD_M metres ahead of the ego fit in the frame, the distance the expert's commentary
   looks ahead). highway-env cannot rotate its view, so a square canvas centred on the ego, large enough to hold the
-  frame at any heading, is rendered and resampled (bilinear, pure numpy) into the camera size.
+  frame at any heading, is rendered and resampled (one bilinear affine transform in Pillow) into the camera size.
 """
 
 from __future__ import annotations

@@ -127,8 +127,8 @@ def lr_at(step: int, c: TrainConfig) -> float:
 
 
 def _row(step: int, loss: Losses, lr: float, started: float) -> dict[str, Any]:
-    return {"step": step, "loss": float(loss.total), "direct_l1": loss.direct_l1, "language_l1": loss.language_l1,
-            "text_ce": loss.text_ce, "text_accuracy": loss.text_accuracy, "lr": lr,
+    return {"step": step, "loss": float(loss.total.detach()), "direct_l1": loss.direct_l1,
+            "language_l1": loss.language_l1, "text_ce": loss.text_ce, "text_accuracy": loss.text_accuracy, "lr": lr,
             "elapsed_s": round(time.perf_counter() - started, 1)}
 
 
