@@ -127,7 +127,9 @@ TINY = BackboneConfig(
 # - 2×1 tiles of 192 px, patch 16 → 12² patches → pixel shuffle 0.5 → 36 tokens per tile, 72 image tokens;
 # - InternViT-style tower of 2 layers × 192 wide; Qwen2 of 2 layers, hidden 896 (BLUE's gate input), 4 query and
 #   2 KV heads of 64 (Qwen2-0.5B: 14 and 2 of 64), FFN 512: a training step costs a third of tiny's LLM;
-# - the tokenizer's merges learnt on the expert's commentary (tokenizer.DRIVE_CORPUS), so a comment is ~15 tokens.
+# - the tokenizer's merges learnt on the expert's commentary (tokenizer.DRIVE_CORPUS), so a comment is ~15 tokens;
+# - the world-aligned camera view: the ego_forward one (`train-backbone reproduce --camera-view ego_forward`) was
+#   tried and drove worse (docs/drive_model.md#what-the-camera-shows).
 DRIVE = BackboneConfig(
     name="drive",
     vision=VisionConfig(hidden_size=192, num_layers=2, num_heads=3, intermediate_size=768, image_size=192,
@@ -137,7 +139,6 @@ DRIVE = BackboneConfig(
         head_dim=64, max_position_embeddings=2048,
     ),
     camera_size=(192, 384),
-    camera_view="ego_forward",
     crop_bottom_fraction=0.0,
     tokenizer="drive",
 )

@@ -29,6 +29,24 @@ def _dirs(text: str) -> list[Path]:
     return dirs
 
 
+def _view_option(parser: argparse.ArgumentParser) -> None:
+    from bluevla.clients.protocol import CAMERA_VIEWS
+
+    parser.add_argument("--camera-view", dest="camera_view", choices=CAMERA_VIEWS,
+                        help="render and train on this view instead of the preset's (clients/sim/camera.py; a "
+                             "candidate to measure before shipping it) [the preset's]")
+
+
+def _config(name: str, camera_view: str | None):
+    """The preset, in `camera_view` when one is given."""
+    import dataclasses
+
+    from bluevla.models.config import preset
+
+    cfg = preset(name)
+    return cfg if camera_view is None else dataclasses.replace(cfg, camera_view=camera_view)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train-backbone", help="collect expert data on highway-env and train a backbone preset")
     sub = p.add_subparsers(dest="action", metavar="ACTION")
@@ -43,6 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--driver", metavar="BACKBONE",
                    help="DAgger: this trained backbone (preset or directory) drives, the expert labels [the expert "
                         "drives, with perturbations]")
+    _view_option(c)
     c.add_argument("--no-progress", dest="progress", action="store_false")
     c.set_defaults(func=_collect)
 
@@ -61,6 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
     t.add_argument("--log-every", dest="log_every", type=int, default=10)
     t.add_argument("--json", type=Path, metavar="PATH", help="write the summary here")
+    _view_option(t)
     t.add_argument("--no-progress", dest="progress", action="store_false")
     t.set_defaults(func=_train)
 
@@ -73,6 +93,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--steps", type=int, help="override the recipe's training steps (a quick try)")
     r.add_argument("--scenarios", help="override the recipe's scenarios, comma-separated")
     r.add_argument("--seeds", type=_seeds, help="override the recipe's training seeds")
+    _view_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
     r.set_defaults(func=_reproduce)
 
@@ -86,10 +107,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from bluevla.models.config import preset
     from bluevla.models.toolkit.drive_data import collect
 
-    cfg = preset(args.backbone)
+    cfg = _config(args.backbone, args.camera_view)
     summary = collect(args.scenarios.split(","), args.seeds, args.out, cfg.camera_size, workers=args.workers,
                       driver=args.driver, progress=args.progress, camera_view=cfg.camera_view)
     keys = ("camera_hw", "camera_view", "seeds", "driver", "frames", "scenarios")
@@ -98,14 +118,14 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from bluevla.models.config import preset
     from bluevla.models.toolkit.drive_ship import run_training
     from bluevla.models.toolkit.drive_train import TrainConfig
 
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
                     warmup_steps=args.warmup)
-    summary = run_training(preset(args.backbone), args.data, args.val, args.out, c, log_path=args.log,
-                           summary_path=args.json, progress=args.progress, init_dir=args.init)
+    cfg = _config(args.backbone, args.camera_view)
+    summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
+                           progress=args.progress, init_dir=args.init)
     return _print_summary(summary)
 
 
@@ -118,7 +138,6 @@ def _print_summary(summary: dict) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from bluevla.models.config import preset
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, reproduce
 
     recipe = SHIPPED_RECIPE
@@ -128,7 +147,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:
         recipe = dataclasses.replace(recipe, train_seeds=tuple(args.seeds))
-    summary = reproduce(preset("drive"), args.work, args.out, recipe, workers=args.workers, progress=args.progress)
+    summary = reproduce(_config("drive", args.camera_view), args.work, args.out, recipe, workers=args.workers,
+                        progress=args.progress)
     return _print_summary(summary)
 
 

@@ -70,7 +70,7 @@ def test_unknown_views_are_refused_by_the_camera_and_the_backbone_config():
     data["camera_view"] = "fisheye"
     with pytest.raises(ValueError, match="camera_view"):
         BackboneConfig.from_dict(data)
-    assert DRIVE.camera_view == "ego_forward" and TINY.camera_view == "world"
+    assert DRIVE.camera_view == TINY.camera_view == "world"  # ego_forward was tried on drive: it drove worse
 
 
 def test_an_old_config_without_a_view_is_the_world_view():

@@ -30,9 +30,10 @@ from bluevla.models.toolkit.drive_train import (
 )
 from bluevla.models.types import Frame
 
-# The drive preset's layout (2×1 tiles, top-down camera, drive tokenizer), shrunk to train in seconds.
+# The drive preset's layout (2×1 tiles, top-down camera, drive tokenizer), shrunk to train in seconds; in the
+# ego_forward view, so that reproduce's end-to-end test drives the turned crop too.
 SMALL = dataclasses.replace(
-    DRIVE, name="drive-test", camera_size=(32, 64),
+    DRIVE, name="drive-test", camera_size=(32, 64), camera_view="ego_forward",
     vision=VisionConfig(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, image_size=32, patch_size=8),
     language=LanguageConfig(hidden_size=64, num_layers=1, num_heads=2, num_kv_heads=1, intermediate_size=128,
                             vocab_size=512, head_dim=32, max_position_embeddings=512))
@@ -235,3 +236,26 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
     assert recipe == shipped
     assert not set(SHIPPED_RECIPE.train_seeds) & set(SHIPPED_RECIPE.val_seeds)
     assert max(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) < EVAL_SEED_FLOOR
+
+
+def test_the_drive_preset_is_the_shipped_weights_config_so_reproduce_rebuilds_them():
+    from pathlib import Path
+
+    from bluevla.models.config import BackboneConfig
+
+    shipped = Path(__file__).parents[4] / "models" / "weights" / "drive" / "bluevla_backbone.json"
+    assert BackboneConfig.from_dict(json.loads(shipped.read_text())) == DRIVE  # camera view included
+
+
+def test_train_backbone_takes_another_camera_view_for_a_candidate():
+    from bluevla.models.toolkit.drive_cli import _config
+    from bluevla.service.cli import build_parser
+
+    other = "ego_forward" if DRIVE.camera_view == "world" else "world"
+    args = build_parser().parse_args(["train-backbone", "reproduce", "--work", "w", "--out", "o",
+                                      "--camera-view", other])
+    cfg = _config("drive", args.camera_view)
+    assert cfg.camera_view == other and dataclasses.replace(cfg, camera_view=DRIVE.camera_view) == DRIVE
+    assert _config("drive", None) == DRIVE
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train-backbone", "collect", "--out", "o", "--camera-view", "side"])
