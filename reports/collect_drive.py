@@ -1,4 +1,5 @@
-"""Collect the runs of measure_drive.sh into reports/drive_model.json (usage: python collect_drive.py OUT_DIR).
+"""Collect the runs of measure_drive.sh into reports/drive_model.json (usage: python collect_drive.py OUT_DIR
+[REPORT]; REPORT: another file, for a candidate measured with BACKBONE=DIR before shipping it).
 
 Per scenario and mode: success rate, driving score and route completion (from each run's results.json, as
 `bluevla analyze results` computes them), language-activation ratio and latency; the expert and lane keeper from
@@ -13,6 +14,8 @@ from pathlib import Path
 
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/drive_eval")
 here = Path(__file__).parent
+report_path = Path(sys.argv[2]) if len(sys.argv) > 2 else here / "drive_model.json"
+served: dict = {}
 fair = json.loads((here / "sim_fairness.json").read_text())["scenarios"]
 table: dict = {}
 per_route: dict = {}
@@ -21,6 +24,8 @@ for summary_path in sorted(out.glob("*/*/summary.json")):
     records = json.loads((summary_path.parent / "results.json").read_text())["_checkpoint"]["records"]
     completion = [r["scores"]["score_route"] for r in records]
     scenario, mode = summary["scenario"], summary["mode"]
+    served.setdefault(summary_path.parent.parent.name, {"backbone": summary.get("backbone"),
+                                                        "camera_view": summary.get("camera_view")})
     label = summary_path.parent.parent.name  # drive: the trained preset; tiny: the random one (direct mode)
     if label != "drive":
         mode = f"{label}-random-{mode}"
@@ -41,15 +46,18 @@ differs = {s: [rid for rid, m in routes.items() if "direct" in m and "language" 
            for s, routes in per_route.items()}
 report = {
     "command": "OUT=/tmp/drive_eval sh reports/measure_drive.sh && python reports/collect_drive.py /tmp/drive_eval",
-    "notes": "drive preset (models/weights/drive) served by bluevla serve; run seed 1000 (reset seeds 1000000 + "
+    "notes": ("drive preset (models/weights/drive)" if report_path == here / "drive_model.json" else
+              "a candidate backbone (measure_drive.sh BACKBONE=DIR), not the shipped weights,") +
+             " served by bluevla serve; run seed 1000 (reset seeds 1000000 + "
              "episode), disjoint from the training seeds 0-59 and held-out shards 90-93. expert / lane-keeper rows "
              "are reports/sim_fairness.json (30 routes, same seed); tiny-random-direct: the random tiny preset.",
+    "served": served,
     "scenarios": table,
     "routes_where_direct_and_language_differ": differs,
 }
 for name in ("eval_text.json", "bench.json"):
     if (out / name).is_file():
         report[name.removesuffix(".json")] = json.loads((out / name).read_text())
-(here / "drive_model.json").write_text(json.dumps(report, indent=2) + "\n")
+report_path.write_text(json.dumps(report, indent=2) + "\n")
 for scenario, row in table.items():
     print(scenario, {m: f"SR {100 * r['success_rate']:.0f}% of {r['episodes']}" for m, r in row.items()})
