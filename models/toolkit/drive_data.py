@@ -80,7 +80,12 @@ class PerturbedExpert:
 class ModelDriven:
     """DAgger: records the expert's clean reply as the label and returns the model's own direct-mode decision."""
 
-    def __init__(self, expert: Any, policy: Any) -> None:
+    def __init__(self, expert: Any, policy: Any, camera_view: str | None = None) -> None:
+        """`camera_view`: the view the frames are rendered in; a model trained on another is refused."""
+        trained_on = policy.info().camera_view
+        if camera_view is not None and trained_on != camera_view:
+            raise ValueError(f"--driver: {policy.info().backbone} was trained on the {trained_on!r} camera view, "
+                             f"the frames would be {camera_view!r}: pass --camera-view {trained_on}")
         self.expert, self.policy = expert, policy
         self.rows: list[dict[str, Any]] = []
 
@@ -133,7 +138,7 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
         agent = PerturbedExpert(Expert(), NoiseConfig(**noise),
                                 np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
     else:
-        agent = ModelDriven(Expert(), _driving_policy(driver))
+        agent = ModelDriven(Expert(), _driving_policy(driver), camera_view)
     env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6, camera_view=camera_view))
     try:
         out = run_episode(env, sc, episode, seed=seed, mode="direct", route_id=route_id(scenario, episode),

@@ -180,6 +180,9 @@ def test_model_driven_collection_executes_the_model_and_records_the_expert():
     np.testing.assert_allclose(executed["speed_wps"], model.speed_wps)
     [row] = agent.rows  # ... what is learnt is the expert's answer from that state
     assert float(row["route"][0, 0]) == 7.0 and row["text"].startswith("Keeping") and not row["perturbed"]
+    with pytest.raises(ValueError, match="camera view"):  # a model never drives on frames of another view
+        ModelDriven(_FixedExpert(), policy, camera_view="world")
+    assert ModelDriven(_FixedExpert(), policy, camera_view=SMALL.camera_view).policy is policy
 
 
 def test_shards_of_several_folders_load_in_the_order_given(tmp_path):
