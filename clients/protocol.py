@@ -47,6 +47,13 @@ _OBJECT_REPR = re.compile(r"<[^<>]*? at 0x[0-9a-fA-F]+>")  # e.g. <_io.BytesIO o
 _MAX_MESSAGE_CHARS = 300
 
 
+def check_camera_view(view: str) -> str:
+    """`view` when it is one of CAMERA_VIEWS; a ValueError naming the field otherwise."""
+    if view not in CAMERA_VIEWS:
+        raise ValueError(f"camera_view: unknown view {view!r}; choose one of {', '.join(CAMERA_VIEWS)}")
+    return view
+
+
 class ProtocolError(ValueError):
     """A request the protocol refuses. `field` names the offending key (None for the whole body)."""
 

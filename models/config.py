@@ -11,7 +11,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from bluevla.clients.protocol import CAMERA_VIEWS
+from bluevla.clients.protocol import check_camera_view
 
 
 @dataclass(frozen=True)
@@ -66,8 +66,7 @@ class BackboneConfig:
     seed: int = 0  # weights are a function of (config, seed)
 
     def __post_init__(self) -> None:
-        if self.camera_view not in CAMERA_VIEWS:
-            raise ValueError(f"backbone config: camera_view {self.camera_view!r} is not one of {list(CAMERA_VIEWS)}")
+        check_camera_view(self.camera_view)
 
     @property
     def tokens_per_tile(self) -> int:

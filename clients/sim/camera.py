@@ -19,16 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from bluevla.clients.protocol import CAMERA_VIEWS
+from bluevla.clients.protocol import check_camera_view
 
 EGO_COLUMN = 0.2  # the ego's column, as a fraction of the frame width (ego_forward)
 FORWARD_M = 64.0  # metres of road ahead of the ego in the frame (ego_forward)
-
-
-def check_view(view: str) -> str:
-    if view not in CAMERA_VIEWS:
-        raise ValueError(f"camera_view: unknown view {view!r}; choose one of {', '.join(CAMERA_VIEWS)}")
-    return view
 
 
 @dataclass(frozen=True)
@@ -39,7 +33,7 @@ class Camera:
     view: str = "world"
 
     def __post_init__(self) -> None:
-        check_view(self.view)
+        check_camera_view(self.view)
 
     @property
     def scale(self) -> float:

@@ -82,9 +82,10 @@ class ModelDriven:
 
     def __init__(self, expert: Any, policy: Any, camera_view: str | None = None) -> None:
         """`camera_view`: the view the frames are rendered in; a model trained on another is refused."""
-        trained_on = policy.info().camera_view
+        info = policy.info()
+        trained_on = info.camera_view
         if camera_view is not None and trained_on != camera_view:
-            raise ValueError(f"--driver: {policy.info().backbone} was trained on the {trained_on!r} camera view, "
+            raise ValueError(f"--driver: {info.backbone} was trained on the {trained_on!r} camera view, "
                              f"the frames would be {camera_view!r}: pass --camera-view {trained_on}")
         self.expert, self.policy = expert, policy
         self.rows: list[dict[str, Any]] = []
