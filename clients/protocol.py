@@ -35,7 +35,7 @@ CONTENT_TYPE_MSGPACK = "application/msgpack"
 MSGPACK_CONTENT_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 MAX_IMAGE_SIDE = 8192  # pixels; anything larger is refused before it reaches the model
 # simulator views a backbone can be trained on (BackboneConfig.camera_view; clients/sim/camera.py renders them)
-CAMERA_VIEWS = ("world", "ego_forward")
+CAMERA_VIEWS = ("world", "world_trails", "ego_forward")
 MAX_DEADLINE_MS = 3_600_000.0  # an hour: anything longer is not a deadline for a driving decision
 MAX_ABS_SPEED = 1000.0  # m/s; keeps the prompt's number formatting bounded
 _INT64_MAX = 2**63 - 1
@@ -519,7 +519,7 @@ class ServerMetadata(BaseModel):
     protocol_version: str = PROTOCOL_VERSION
     backbone: str
     image_size: list[int]  # [H, W] the camera frame the backbone expects
-    camera_view: str = "world"  # the simulator view it was trained on: world | ego_forward (clients/sim/camera.py)
+    camera_view: str = "world"  # the simulator view it was trained on: one of CAMERA_VIEWS (clients/sim/camera.py)
     gate_kind: str
     gate_sha256: str | None
     gate_untrained: bool = False

@@ -5,6 +5,10 @@ was trained on):
 - `world`: highway-env's own render at the camera size, world-aligned around the ego with each scenario's scale and
   centring (racetrack 5.5 px/m with the ego centred, so at 384×192 only 17.5 m ahead on a track section that runs
   up the frame). Kept for the random presets and models trained on it.
+- `world_trails`: the world view with highway-env's motion history drawn (`show_trajectories`): each vehicle, the ego
+  included, leaves six translucent copies of itself, one every 1/3 s over the last 2 s, so one frame shows how fast
+  and where each car is going (their spacing is its speed / 3). A single top-down frame otherwise hides the other
+  cars' speeds, which the expert's following, merging and lane-change decisions use.
 - `ego_forward`: the view turns with the car: heading to the right, the ego at EGO_COLUMN of the width, one scale
   for every scenario (FORWARD_M metres ahead of the ego fit in the frame, the distance the expert's commentary
   looks ahead). highway-env cannot rotate its view, so a square canvas centred on the ego, large enough to hold the
@@ -52,13 +56,15 @@ class Camera:
         """The render keys of highway-env's config; they override the scenario's own scale and centring."""
         if self.view == "world":
             return {"screen_height": int(self.hw[0]), "screen_width": int(self.hw[1])}
+        if self.view == "world_trails":  # highway-env records each vehicle's states and draws them
+            return {"screen_height": int(self.hw[0]), "screen_width": int(self.hw[1]), "show_trajectories": True}
         side = self.canvas
         return {"screen_height": side, "screen_width": side, "scaling": self.scale,
                 "centering_position": [0.5, 0.5]}
 
     def frame(self, render: np.ndarray, heading: float) -> np.ndarray:
         """highway-env's render (h, w, 3) → the camera frame (H, W, 3) uint8."""
-        if self.view == "world":
+        if self.view in ("world", "world_trails"):
             return fit_frame(render, self.hw)
         return forward_crop(render, heading, self.hw, EGO_COLUMN)
 

@@ -93,6 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--steps", type=int, help="override the recipe's training steps (a quick try)")
     r.add_argument("--scenarios", help="override the recipe's scenarios, comma-separated")
     r.add_argument("--seeds", type=_seeds, help="override the recipe's training seeds")
+    r.add_argument("--train-seed", dest="train_seed", type=int,
+                   help="override the recipe's training seed (weights and batch order; the data stay the same): "
+                        "retrain on the kept shards to measure the spread between seeds")
     _view_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
     r.set_defaults(func=_reproduce)
@@ -135,19 +138,28 @@ def _print_summary(summary: dict) -> int:
     return 0
 
 
-def _reproduce(args: argparse.Namespace) -> int:
+def _recipe(args: argparse.Namespace):
+    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed)."""
     import dataclasses
 
-    from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, reproduce
+    from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
 
-    recipe = SHIPPED_RECIPE
+    recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
     if args.steps is not None:
-        recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, steps=args.steps))
+        train = dataclasses.replace(train, steps=args.steps)
+    if args.train_seed is not None:
+        train = dataclasses.replace(train, seed=args.train_seed)
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:
         recipe = dataclasses.replace(recipe, train_seeds=tuple(args.seeds))
-    summary = reproduce(_config("drive", args.camera_view), args.work, args.out, recipe, workers=args.workers,
+    return dataclasses.replace(recipe, train=train)
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from bluevla.models.toolkit.drive_ship import reproduce
+
+    summary = reproduce(_config("drive", args.camera_view), args.work, args.out, _recipe(args), workers=args.workers,
                         progress=args.progress)
     return _print_summary(summary)
 

@@ -57,6 +57,7 @@ def test_the_canvas_holds_the_frame_at_any_heading():
 def test_render_config_per_view():
     world = Camera(HW, "world").env_config()
     assert world == {"screen_height": 192, "screen_width": 384}
+    assert Camera(HW, "world_trails").env_config() == {**world, "show_trajectories": True}
     fwd = Camera(HW, "ego_forward").env_config()
     assert fwd["screen_height"] == fwd["screen_width"] == Camera(HW, "ego_forward").canvas
     assert fwd["centering_position"] == [0.5, 0.5]
@@ -101,3 +102,36 @@ def test_highway_env_renders_the_ego_where_the_crop_expects_it():
     scale = Camera(HW, "ego_forward").scale
     assert np.ptp(cols) == pytest.approx(ego.LENGTH * scale, abs=3)  # lengthwise along the frame's columns
     assert np.ptp(rows) <= ego.WIDTH * scale + 1 < np.ptp(cols)  # (the outline and the resample thin it)
+
+
+def test_world_trails_draws_where_each_car_was_and_the_world_view_does_not():
+    """A real render after 2 s of driving: with trails, translucent copies of the ego lie behind it (left of it,
+    driving along +x), reaching back as far as it drove in 25 ticks (the oldest copy drawn); the plain world view
+    draws nothing there."""
+    pytest.importorskip("highway_env")
+    from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env
+
+    scenario = SCENARIOS["highway"]
+    frames = {}
+    for view in ("world", "world_trails"):
+        env = make_env(scenario, env_config(scenario, 0, HW, duration_s=1e6, camera_view=view))
+        try:
+            env.reset(seed=0)
+            u = env.unwrapped
+            u.road.vehicles[:] = [u.vehicle]  # alone: whatever is drawn off the ego is its own history
+            u.vehicle.heading, u.vehicle.speed = 0.0, 6.0  # slow, so its history stays in the frame
+            for _ in range(30):  # 2 s at 15 Hz, holding the speed
+                env.step(np.zeros(2, dtype=np.float32))
+            frames[view] = Camera(HW, view).frame(env.render(), u.vehicle.heading).astype(int)
+            speed = float(u.vehicle.speed)
+        finally:
+            env.close()
+    changed = np.abs(frames["world_trails"] - frames["world"]).sum(axis=2) > 30
+    rows, cols = np.nonzero(changed)
+    assert len(rows) > 100, "the trail view drew no history"
+    ego_col = scenario.config.get("centering_position", [0.3, 0.5])[0] * HW[1]
+    scaling = scenario.config.get("scaling", 5.5)
+    assert cols.max() < ego_col + u.vehicle.LENGTH / 2 * scaling  # nothing ahead of the ego's front
+    assert np.mean(cols < ego_col - u.vehicle.LENGTH / 2 * scaling) > 0.6  # mostly behind its tail
+    reach = 25 / 15 * speed + u.vehicle.LENGTH / 2 + 1.0  # the oldest copy's tail (highway-env draws 1 m tyres)
+    assert ego_col - cols.min() == pytest.approx(reach * scaling, abs=4)

@@ -262,3 +262,15 @@ def test_train_backbone_takes_another_camera_view_for_a_candidate():
     assert _config("drive", None) == DRIVE
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train-backbone", "collect", "--out", "o", "--camera-view", "side"])
+
+
+def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe():
+    from bluevla.models.toolkit.drive_cli import _recipe
+    from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
+    from bluevla.service.cli import build_parser
+
+    base = ["train-backbone", "reproduce", "--work", "w", "--out", "o"]
+    assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
+    recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50"]))
+    assert (recipe.train.seed, recipe.train.steps) == (3, 50) and SHIPPED_RECIPE.train.seed != 3
+    assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
