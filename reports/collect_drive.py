@@ -15,6 +15,7 @@ from pathlib import Path
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/drive_eval")
 here = Path(__file__).parent
 report_path = Path(sys.argv[2]) if len(sys.argv) > 2 else here / "drive_model.json"
+shipped = report_path.resolve() == (here / "drive_model.json").resolve()
 served: dict = {}
 fair = json.loads((here / "sim_fairness.json").read_text())["scenarios"]
 table: dict = {}
@@ -45,8 +46,10 @@ for scenario, row in table.items():
 differs = {s: [rid for rid, m in routes.items() if "direct" in m and "language" in m and m["direct"] != m["language"]]
            for s, routes in per_route.items()}
 report = {
-    "command": "OUT=/tmp/drive_eval sh reports/measure_drive.sh && python reports/collect_drive.py /tmp/drive_eval",
-    "notes": ("drive preset (models/weights/drive)" if report_path == here / "drive_model.json" else
+    "command": ("OUT=/tmp/drive_eval sh reports/measure_drive.sh && python reports/collect_drive.py /tmp/drive_eval"
+                if shipped else f"OUT={out} MODES=direct N_tiny=0 BACKBONE=DIR VAL=WORK/val sh "
+                f"reports/measure_drive.sh && python reports/collect_drive.py {out} {report_path}"),
+    "notes": ("drive preset (models/weights/drive)" if shipped else
               "a candidate backbone (measure_drive.sh BACKBONE=DIR), not the shipped weights,") +
              " served by bluevla serve; run seed 1000 (reset seeds 1000000 + "
              "episode), disjoint from the training seeds 0-59 and held-out shards 90-93. expert / lane-keeper rows "
