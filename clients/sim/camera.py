@@ -40,6 +40,11 @@ class Camera:
         check_camera_view(self.view)
 
     @property
+    def world_aligned(self) -> bool:
+        """highway-env's own render at the camera size (world, world_trails), not the turned ego_forward crop."""
+        return self.view != "ego_forward"
+
+    @property
     def scale(self) -> float:
         """Pixels per metre of the ego_forward frame."""
         return (1.0 - EGO_COLUMN) * self.hw[1] / FORWARD_M
@@ -54,17 +59,18 @@ class Camera:
 
     def env_config(self) -> dict[str, Any]:
         """The render keys of highway-env's config; they override the scenario's own scale and centring."""
-        if self.view == "world":
-            return {"screen_height": int(self.hw[0]), "screen_width": int(self.hw[1])}
-        if self.view == "world_trails":  # highway-env records each vehicle's states and draws them
-            return {"screen_height": int(self.hw[0]), "screen_width": int(self.hw[1]), "show_trajectories": True}
+        if self.world_aligned:
+            config: dict[str, Any] = {"screen_height": int(self.hw[0]), "screen_width": int(self.hw[1])}
+            if self.view == "world_trails":  # highway-env records each vehicle's states and draws them
+                config["show_trajectories"] = True
+            return config
         side = self.canvas
         return {"screen_height": side, "screen_width": side, "scaling": self.scale,
                 "centering_position": [0.5, 0.5]}
 
     def frame(self, render: np.ndarray, heading: float) -> np.ndarray:
         """highway-env's render (h, w, 3) → the camera frame (H, W, 3) uint8."""
-        if self.view in ("world", "world_trails"):
+        if self.world_aligned:
             return fit_frame(render, self.hw)
         return forward_crop(render, heading, self.hw, EGO_COLUMN)
 
