@@ -336,6 +336,8 @@ def commentary(why: str, v: float, obstacles: list[Obstacle]) -> str:
         o = min(obstacles, key=lambda o: o.gap_m)
         if o.kind == "crossing":
             return f"Yielding to the crossing {o.name}, {o.gap_m:.0f} m ahead."
+        if o.gap_m < 0.5:  # it overlaps the ego lengthwise (a ramp or adjacent car alongside), not "-5 m away"
+            return f"Slowing down for the {o.name} alongside."
         return f"Slowing down for the {o.name} ahead, {o.gap_m:.0f} m away."
     if why == "curve":
         return f"Slowing down for the bend at {v:.0f} m/s."

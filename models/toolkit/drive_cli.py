@@ -47,6 +47,10 @@ def _config(name: str, camera_view: str | None):
     return cfg if camera_view is None else dataclasses.replace(cfg, camera_view=camera_view)
 
 
+BUCKET_HELP = ("draw rare situations more often (drive_train.TrainConfig.bucket_power: 0 uniform within a "
+               "scenario, 1 every bucket equally often)")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train-backbone", help="collect expert data on highway-env and train a backbone preset")
     sub = p.add_subparsers(dest="action", metavar="ACTION")
@@ -77,6 +81,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--batch-size", dest="batch_size", type=int, default=8)
     t.add_argument("--lr", type=float, default=5e-4)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
+                   help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
     t.add_argument("--log-every", dest="log_every", type=int, default=10)
     t.add_argument("--json", type=Path, metavar="PATH", help="write the summary here")
@@ -96,6 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--train-seed", dest="train_seed", type=int,
                    help="override the recipe's training seed (weights and batch order; the data stay the same): "
                         "retrain on the kept shards to measure the spread between seeds")
+    r.add_argument("--bucket-power", dest="bucket_power", type=float,
+                   help=BUCKET_HELP)
     _view_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
     r.set_defaults(func=_reproduce)
@@ -125,7 +133,7 @@ def _train(args: argparse.Namespace) -> int:
     from bluevla.models.toolkit.drive_train import TrainConfig
 
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
-                    warmup_steps=args.warmup)
+                    warmup_steps=args.warmup, bucket_power=args.bucket_power)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
@@ -139,7 +147,7 @@ def _print_summary(summary: dict) -> int:
 
 
 def _recipe(args: argparse.Namespace):
-    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed)."""
+    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets)."""
     import dataclasses
 
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
@@ -149,6 +157,8 @@ def _recipe(args: argparse.Namespace):
         train = dataclasses.replace(train, steps=args.steps)
     if args.train_seed is not None:
         train = dataclasses.replace(train, seed=args.train_seed)
+    if args.bucket_power is not None:
+        train = dataclasses.replace(train, bucket_power=args.bucket_power)
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:

@@ -42,6 +42,10 @@ class TrainConfig:
     val_seeds_from: int = 50  # shards with seed >= this are held out (validation, gate calibration, text eval)
     log_every: int = 25
     balance_scenarios: bool = True  # each scenario ~equally often in the batches (highway routes are 4x shorter)
+    # Within a scenario, rows of a rare situation (`action_buckets`: the commentary's reason x braking / steady /
+    # accelerating) are drawn more often, as SimLingo samples from buckets: a bucket of n rows gets a share of its
+    # scenario's draws proportional to n ** (1 - bucket_power). 0: uniform within the scenario; 1: buckets equal.
+    bucket_power: float = 0.0
     seed: int = 0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
@@ -146,16 +150,50 @@ def evaluate(model: SimLingoBackbone, make: SampleMaker, data: Dataset, n: int, 
     return dict(zip(("loss", "direct_l1", "language_l1", "text_ce", "text_accuracy"), map(float, mean)))
 
 
+SPEED_WPS_DT_S = 0.25  # SimLingo's speed waypoints: positions at 0.25 s steps (models/types.py)
+ACCEL_BUCKET_M_S2 = 1.0  # mean acceleration over the speed waypoints' 2.5 s beyond which a row brakes / accelerates
+HARD_BRAKE_M_S2 = 3.0  # ... and beyond which it brakes hard (the expert's last-moment stops: a merging car)
+MAX_BUCKET_BOOST = 5.0  # no row is drawn more than this many times as often as under uniform sampling in its scenario
+
+
+def action_buckets(data: Dataset) -> np.ndarray:
+    """(n,) str: each row's situation, `reason|hard_brake`, `|brake`, `|steady` or `|accel`: the commentary with its
+    numbers masked, and the mean acceleration from the current speed to the speed waypoints' last step."""
+    from bluevla.models.toolkit.drive_eval import template
+
+    end_speed = np.linalg.norm(data.speed_wps[:, -1] - data.speed_wps[:, -2], axis=1) / SPEED_WPS_DT_S
+    accel = (end_speed - data.speed) / (SPEED_WPS_DT_S * data.speed_wps.shape[1])
+    kind = np.select([accel < -HARD_BRAKE_M_S2, accel < -ACCEL_BUCKET_M_S2, accel > ACCEL_BUCKET_M_S2],
+                     ["hard_brake", "brake", "accel"], "steady")
+    return np.array([f"{template(str(t))}|{k}" for t, k in zip(data.text, kind)])
+
+
+def sampling_weights(data: Dataset, c: TrainConfig) -> np.ndarray:
+    """(n,) probabilities of drawing each row: scenarios equal, then buckets within a scenario by `bucket_power`."""
+    groups = data.scenario if c.balance_scenarios else np.zeros(len(data), dtype=str)
+    weights = np.zeros(len(data))
+    for g in np.unique(groups):
+        rows = np.flatnonzero(groups == g)
+        if c.bucket_power:
+            _, inverse, counts = np.unique(action_buckets(data.subset(rows)), return_inverse=True,
+                                           return_counts=True)
+        else:
+            inverse, counts = np.zeros(len(rows), dtype=int), np.array([len(rows)])
+        share = counts ** (1.0 - c.bucket_power)
+        per_row = (share / share.sum())[inverse] / counts[inverse]  # sums to 1 over the scenario's rows
+        per_row = np.minimum(per_row, MAX_BUCKET_BOOST / len(rows))
+        weights[rows] = per_row / per_row.sum()
+    return weights / weights.sum()
+
+
 def batch_order(data: Dataset, c: TrainConfig) -> np.ndarray:
-    """Row indices for all steps: epochs of permutations, or with `balance_scenarios` every scenario equally likely
-    (rows drawn with replacement, uniform within a scenario)."""
+    """Row indices for all steps: epochs of permutations, or with `balance_scenarios` (or `bucket_power`) drawn with
+    replacement by `sampling_weights`."""
     rng = np.random.default_rng(c.seed)
     n = c.steps * c.batch_size
-    if not c.balance_scenarios:
+    if not c.balance_scenarios and not c.bucket_power:
         return np.concatenate([rng.permutation(len(data)) for _ in range(n // len(data) + 1)])[:n]
-    _, inverse, counts = np.unique(data.scenario, return_inverse=True, return_counts=True)
-    weights = 1.0 / (counts[inverse] * len(counts))
-    return rng.choice(len(data), size=n, p=weights / weights.sum())
+    return rng.choice(len(data), size=n, p=sampling_weights(data, c))
 
 
 def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path | None = None,

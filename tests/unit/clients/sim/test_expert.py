@@ -11,7 +11,8 @@ import pytest
 pytest.importorskip("highway_env")
 
 from bluevla.clients.controller import desired_speed  # noqa: E402
-from bluevla.clients.sim.expert import Expert, LaneKeeper  # noqa: E402
+from bluevla.clients.sim.conflicts import Obstacle  # noqa: E402
+from bluevla.clients.sim.expert import Expert, LaneKeeper, commentary  # noqa: E402
 from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env  # noqa: E402
 
 CAMERA = (64, 128)
@@ -156,3 +157,10 @@ def test_expert_waits_for_a_gap_at_the_motorway_join_and_not_for_the_car_behind(
     assert reply["text"].startswith("Waiting for a gap")
     assert np.abs(reply["route"][:, 1]).max() < 0.1  # holds its lane
     assert desired_speed(reply["speed_wps"]) > 8.0  # drops behind the car beside, no emergency stop
+
+
+def test_commentary_names_the_nearest_obstacle_and_a_car_alongside_is_not_a_negative_distance():
+    ahead, alongside = Obstacle(14.2, 20.0, "leader"), Obstacle(-5.0, 25.0, "leader")
+    assert commentary("obstacle", 24.0, [ahead]) == "Slowing down for the car ahead, 14 m away."
+    assert commentary("obstacle", 24.0, [ahead, alongside]) == "Slowing down for the car alongside."
+    assert commentary("curve", 7.4, [ahead]) == "Slowing down for the bend at 7 m/s."

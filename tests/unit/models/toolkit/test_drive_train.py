@@ -20,12 +20,15 @@ from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load
 from bluevla.models.toolkit.drive_eval import _by_scenario, template, token_accuracy
 from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Recipe, _collected, reproduce
 from bluevla.models.toolkit.drive_train import (
+    MAX_BUCKET_BOOST,
     Dataset,
     SampleMaker,
     TrainConfig,
+    action_buckets,
     batch_order,
     cpu_has_native_bf16,
     make_dataset,
+    sampling_weights,
     train,
 )
 from bluevla.models.types import Frame
@@ -115,6 +118,34 @@ def test_balanced_batches_draw_each_scenario_equally_often():
     assert 0.45 < share < 0.55
     plain = batch_order(data, TrainConfig(steps=500, batch_size=8, seed=1, balance_scenarios=False))
     assert float(np.mean(data.scenario[plain] == "highway")) < 0.15
+
+
+def test_buckets_read_the_reason_and_the_braking_from_the_labels():
+    data = toy_dataset(4)
+    data.text = np.array([TEXTS[0], TEXTS[1], TEXTS[1], TEXTS[0]])
+    data.speed_wps = np.cumsum(np.full((4, 10, 2), [1.5, 0.0]), axis=1).astype(np.float32)  # ends at 6 m/s
+    data.speed = np.array([6.0, 6.0, 14.0, 2.0], np.float32)  # 2.5 s to 6 m/s: 0, 0, -3.2, +1.6 m/s²
+    assert list(action_buckets(data)) == ["Keeping the lane at # m/s.|steady", "Slowing down for the car ahead, # m "
+                                          "away.|steady", "Slowing down for the car ahead, # m away.|hard_brake",
+                                          "Keeping the lane at # m/s.|accel"]
+
+
+def test_bucket_power_draws_a_rare_situation_more_often_within_its_scenario_and_caps_the_boost():
+    data = toy_dataset(200)
+    data.text = np.array([TEXTS[1]] * 10 + [TEXTS[0]] * 190)  # the car ahead: 5 % of the rows
+    data.scenario = np.array(["merge"] * 100 + ["highway"] * 100)
+    data.speed_wps = np.cumsum(np.full((200, 10, 2), [1.5, 0.0]), axis=1).astype(np.float32)
+    data.speed = np.full(200, 6.0, np.float32)  # every row steady: the reason alone makes the buckets
+    rare = np.arange(200) < 10
+    uniform = sampling_weights(data, TrainConfig())
+    assert np.isclose(uniform[rare].sum(), 0.5 * 10 / 100)  # scenarios equal, uniform within one
+    sqrt = sampling_weights(data, TrainConfig(bucket_power=0.5))
+    assert np.isclose(sqrt.sum(), 1.0) and np.isclose(sqrt[data.scenario == "merge"].sum(), 0.5)
+    assert np.isclose(sqrt[rare].sum(), 0.5 * np.sqrt(10) / (np.sqrt(10) + np.sqrt(90)))  # 0.13 of merge's draws
+    equal = sampling_weights(data, TrainConfig(bucket_power=1.0))  # an equal share would be 10x: capped at 5x
+    assert np.isclose(equal[rare].max() / uniform[rare].max(), MAX_BUCKET_BOOST, rtol=0.05)
+    order = batch_order(data, TrainConfig(steps=500, batch_size=8, seed=1, bucket_power=0.5))
+    assert 0.10 < float(np.mean(rare[order])) < 0.16
 
 
 def test_bf16_autocast_only_where_the_cpu_has_native_bf16():
@@ -236,7 +267,9 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
     shipped = json.loads((Path(__file__).parents[4] / "reports" / "drive_train.json").read_text())["config"]
     recipe = dataclasses.asdict(SHIPPED_RECIPE.train)
     assert recipe.pop("bf16_autocast") is None and shipped.pop("bf16_autocast") is False  # auto: off on AVX2
-    assert recipe == shipped
+    assert set(shipped) <= set(recipe)
+    defaults = dataclasses.asdict(TrainConfig())  # a field added after the report was written: its default
+    assert recipe == {k: shipped.get(k, defaults[k]) for k in recipe}
     assert not set(SHIPPED_RECIPE.train_seeds) & set(SHIPPED_RECIPE.val_seeds)
     assert max(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) < EVAL_SEED_FLOOR
 
@@ -271,6 +304,7 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
 
     base = ["train-backbone", "reproduce", "--work", "w", "--out", "o"]
     assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
-    recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50"]))
-    assert (recipe.train.seed, recipe.train.steps) == (3, 50) and SHIPPED_RECIPE.train.seed != 3
+    recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5"]))
+    assert (recipe.train.seed, recipe.train.steps, recipe.train.bucket_power) == (3, 50, 0.5)
+    assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
