@@ -12,6 +12,10 @@ route), so one IDM handles them:
   A vehicle moving along the route there (a car joining the lane, or in the lane a lane change goes to) is followed
   at its own position and speed. The ego does not yield once it
   cannot stop before the zone any more (it is committed: stopping inside the zone would be worse).
+- **merging**: a vehicle ahead in the lane next to the ego's corridor, moving along it, whose lane ends (no lane
+  goes on from its end) within `look_ahead_m` plus `horizon_s` of its travel: it will change into the ego's lane
+  (merge-v0's ramp car, on the acceleration lane), so it is followed as a leader from then on, not first when it
+  is already in the corridor, by which time the ego, faster, has ~1.5 s left and must brake at 5 m/s².
 
 Numpy only; reads highway-env vehicles (position, heading, speed, lane_index, route, lane) and the road network's
 `position_heading_along_route`.
@@ -30,6 +34,8 @@ TIME_STEP_S = 0.25  # prediction sampling
 TIME_BUFFER_S = 0.75  # the ego and the other vehicle must not be at the same place within this many seconds
 MAX_BRAKE = 5.0  # m/s², episode.py's BRAKE_DECEL: a zone closer than the stopping distance is committed to
 PARALLEL_COS = 0.7  # cos of the heading difference above which a vehicle moves along the route
+NEXT_LANE_M = 4.5  # beyond the corridor, this much more lateral distance is the adjacent lane (4 m lanes)
+LANE_JOIN_M = 1.0  # a lane goes on from another's end when it starts this close to it
 CROSSING_STANDOFF_M = 3.0  # extra gap kept to a crossing vehicle standing on the route: highway-env's traffic
 # stops for a car its path passes close to, and would wait for the ego forever
 
@@ -55,6 +61,34 @@ def predict_path(network: Any, vehicle: Any, times: np.ndarray) -> np.ndarray:
     s0 = float(vehicle.lane.local_coordinates(vehicle.position)[0])
     v = max(float(vehicle.speed), 0.0)
     return np.array([network.position_heading_along_route(route, s0 + v * t, 0.0, lane_index)[0] for t in times])
+
+
+def _onward(network: Any, lane_index: tuple) -> tuple | None:
+    """The lane that starts where lane `lane_index` ends (on one of the next edges), or None."""
+    lane = network.get_lane(lane_index)
+    end = lane.position(lane.length, 0.0)
+    for to, lanes in network.graph.get(lane_index[1], {}).items():
+        for i, nxt in enumerate(lanes):
+            if np.linalg.norm(nxt.position(0.0, 0.0) - end) < LANE_JOIN_M:
+                return (lane_index[1], to, i)
+    return None
+
+
+def metres_to_lane_end(network: Any, lane_index: tuple, s: float, within: float) -> float | None:
+    """Metres from `s` on lane `lane_index` to where it ends while a lane beside it goes on and the road narrows (an
+    acceleration lane: its traffic must change lanes there), following the lanes that go on from its end, if within
+    `within` metres; None otherwise (the lane goes on, or the whole road ends there: the map's edge)."""
+    remaining = network.get_lane(lane_index).length - s
+    while remaining <= within:
+        nxt = _onward(network, lane_index)
+        if nxt is None:  # an ending lane: the next edges have fewer lanes and one beside it goes on
+            a, b, _ = lane_index
+            here, after = len(network.graph[a][b]), [len(lanes) for lanes in network.graph.get(b, {}).values()]
+            beside = any(_onward(network, (a, b, i)) is not None for i in range(here))
+            return max(remaining, 0.0) if beside and after and max(after) < here else None
+        lane_index = nxt
+        remaining += network.get_lane(lane_index).length
+    return None
 
 
 def route_heading(route: Route, station: float) -> float:
@@ -95,6 +129,11 @@ def find_obstacles(env: Any, route: Route, station: float, v: float, go_speed: f
             if s_o > station:  # behind or beside the ego in its corridor: it is the one to brake
                 standoff = 0.0 if abs(cos) >= PARALLEL_COS else CROSSING_STANDOFF_M
                 out.append(Obstacle(s_o - station - length - standoff, v_along, "leader"))
+            continue
+        if s_o > station and lateral < c.corridor_m + NEXT_LANE_M and cos >= PARALLEL_COS and metres_to_lane_end(
+                env.road.network, other.lane_index, float(other.lane.local_coordinates(position)[0]),
+                c.look_ahead_m + v_along * c.horizon_s) is not None:  # merging: its lane ends, ours goes on
+            out.append(Obstacle(s_o - station - length, v_along, "leader"))
             continue
         path = predict_path(env.road.network, other, times)  # (T, 2)
         close = np.linalg.norm(ego_path[:, None, :] - path[None, :, :], axis=-1) < c.conflict_m  # (T, T)
