@@ -15,7 +15,8 @@ route), so one IDM handles them:
 - **merging**: a vehicle ahead in the lane next to the ego's corridor, moving along it, whose lane ends (no lane
   goes on from its end) within `look_ahead_m` plus `horizon_s` of its travel: it will change into the ego's lane
   (merge-v0's ramp car, on the acceleration lane), so it is followed as a leader from then on, not first when it
-  is already in the corridor, by which time the ego, faster, has ~1.5 s left and must brake at 5 m/s².
+  is already in the corridor, by which time the ego, faster, has ~1.5 s left and must brake at 5 m/s². Only
+  while it moves at `MERGE_MIN_SPEED_M_S` or more: one slowing to a stop at its lane end waits for a gap.
 
 Numpy only; reads highway-env vehicles (position, heading, speed, lane_index, route, lane) and the road network's
 `position_heading_along_route`.
@@ -35,6 +36,8 @@ TIME_BUFFER_S = 0.75  # the ego and the other vehicle must not be at the same pl
 MAX_BRAKE = 5.0  # m/s², episode.py's BRAKE_DECEL: a zone closer than the stopping distance is committed to
 PARALLEL_COS = 0.7  # cos of the heading difference above which a vehicle moves along the route
 NEXT_LANE_M = 4.5  # beyond the corridor, this much more lateral distance is the adjacent lane (4 m lanes)
+MERGE_MIN_SPEED_M_S = 8.0  # a car on an ending lane slower than this waits there for a gap: the ego goes on past
+# it (followed down to a stop, it would stop the ego beside the lane end for ever: neither would give way)
 LANE_JOIN_M = 1.0  # a lane goes on from another's end when it starts this close to it
 CROSSING_STANDOFF_M = 3.0  # extra gap kept to a crossing vehicle standing on the route: highway-env's traffic
 # stops for a car its path passes close to, and would wait for the ego forever
@@ -130,9 +133,10 @@ def find_obstacles(env: Any, route: Route, station: float, v: float, go_speed: f
                 standoff = 0.0 if abs(cos) >= PARALLEL_COS else CROSSING_STANDOFF_M
                 out.append(Obstacle(s_o - station - length - standoff, v_along, "leader"))
             continue
-        if s_o > station and lateral < c.corridor_m + NEXT_LANE_M and cos >= PARALLEL_COS and metres_to_lane_end(
+        if (s_o > station and v_along >= MERGE_MIN_SPEED_M_S and lateral < c.corridor_m + NEXT_LANE_M
+                and cos >= PARALLEL_COS and metres_to_lane_end(
                 env.road.network, other.lane_index, float(other.lane.local_coordinates(position)[0]),
-                c.look_ahead_m + v_along * c.horizon_s) is not None:  # merging: its lane ends, ours goes on
+                c.look_ahead_m + v_along * c.horizon_s) is not None):  # merging: its lane ends, ours goes on
             out.append(Obstacle(s_o - station - length, v_along, "leader"))
             continue
         path = predict_path(env.road.network, other, times)  # (T, 2)

@@ -169,11 +169,12 @@ def test_commentary_names_the_nearest_obstacle_and_a_car_alongside_is_not_a_nega
 def test_expert_follows_a_car_on_the_ending_acceleration_lane_before_it_merges_and_not_one_whose_lane_goes_on():
     # merge-v0: lane ("b", "c", 2) ends at x = 310 m (the road narrows to two lanes); a car on it 35 m ahead of the
     # ego, slower, will change into the ego's lane: the expert slows for it now. The same car one lane to the
-    # other side, whose lane goes on, is passed at cruise speed.
+    # other side, whose lane goes on, is passed at cruise speed, and so is one crawling to its lane's end (it waits
+    # there for a gap: followed to a stop, neither would give way).
     from bluevla.clients.sim.conflicts import metres_to_lane_end
 
     replies = {}
-    for lane in (("b", "c", 2), ("b", "c", 0)):
+    for lane, speed in ((("b", "c", 2), 20.0), (("b", "c", 0), 20.0), (("b", "c", 2), 5.0)):
         expert = Expert()
         env, u = _started(expert, "merge", vehicles_count=0)
         try:
@@ -183,11 +184,12 @@ def test_expert_follows_a_car_on_the_ending_acceleration_lane_before_it_merges_a
             car = next(v for v in u.road.vehicles if v is not u.vehicle)
             u.road.vehicles = [u.vehicle, car]
             _put(u, u.vehicle, ("a", "b", 1), 215.0, 28.0)
-            _put(u, car, lane, 250.0, 20.0)
+            _put(u, car, lane, 250.0, speed)
             expert.begin(u, SCENARIOS["merge"].plan(u, 0))  # the ego's station where it now is
-            replies[lane[2]] = expert.infer({})
+            replies[lane[2], speed] = expert.infer({})
         finally:
             env.close()
-    assert replies[2]["text"] == "Slowing down for the car ahead, 30 m away."
-    assert desired_speed(replies[2]["speed_wps"]) < 25.0
-    assert replies[0]["text"].startswith("Keeping the lane")
+    assert replies[2, 20.0]["text"] == "Slowing down for the car ahead, 30 m away."
+    assert desired_speed(replies[2, 20.0]["speed_wps"]) < 25.0
+    assert replies[0, 20.0]["text"].startswith("Keeping the lane")
+    assert replies[2, 5.0]["text"].startswith("Keeping the lane")
