@@ -193,3 +193,17 @@ def test_expert_follows_a_car_on_the_ending_acceleration_lane_before_it_merges_a
     assert desired_speed(replies[2, 20.0]["speed_wps"]) < 25.0
     assert replies[0, 20.0]["text"].startswith("Keeping the lane")
     assert replies[2, 5.0]["text"].startswith("Keeping the lane")
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_only_merge_has_a_lane_that_ends_so_the_merging_rule_fires_nowhere_else(name):
+    from bluevla.clients.sim.conflicts import metres_to_lane_end
+
+    env, u = _started(Expert(), name, vehicles_count=0)
+    try:
+        graph = u.road.network.graph
+        ending = [(a, b, i) for a in graph for b in graph[a] for i in range(len(graph[a][b]))
+                  if metres_to_lane_end(u.road.network, (a, b, i), 0.0, 1e5) is not None]
+    finally:
+        env.close()
+    assert ending == ([("b", "c", 2), ("j", "k", 0), ("k", "b", 0)] if name == "merge" else [])
