@@ -109,7 +109,8 @@ def go_profile(v: float, go_speed: float, accel: float, times: np.ndarray) -> np
 
 def find_obstacles(env: Any, route: Route, station: float, v: float, go_speed: float, c: Any) -> list[Obstacle]:
     """Obstacles for the ego at `station` m along `route`, driving at `v` m/s and able to go at `go_speed` m/s.
-    `c` is an ExpertConfig (corridor_m, look_ahead_m, horizon_s, conflict_m, vehicle_length_m, max_accel)."""
+    `c` is an ExpertConfig (corridor_m, look_ahead_m, horizon_s, conflict_m, vehicle_length_m, max_accel,
+    merging_leaders)."""
     ego = env.vehicle
     length = c.vehicle_length_m
     times = np.arange(0.0, c.horizon_s + 1e-9, TIME_STEP_S)  # (T,)
@@ -133,8 +134,8 @@ def find_obstacles(env: Any, route: Route, station: float, v: float, go_speed: f
                 standoff = 0.0 if abs(cos) >= PARALLEL_COS else CROSSING_STANDOFF_M
                 out.append(Obstacle(s_o - station - length - standoff, v_along, "leader"))
             continue
-        if (s_o > station and v_along >= MERGE_MIN_SPEED_M_S and lateral < c.corridor_m + NEXT_LANE_M
-                and cos >= PARALLEL_COS and metres_to_lane_end(
+        if (c.merging_leaders and s_o > station and v_along >= MERGE_MIN_SPEED_M_S
+                and lateral < c.corridor_m + NEXT_LANE_M and cos >= PARALLEL_COS and metres_to_lane_end(
                 env.road.network, other.lane_index, float(other.lane.local_coordinates(position)[0]),
                 c.look_ahead_m + v_along * c.horizon_s) is not None):  # merging: its lane ends, ours goes on
             out.append(Obstacle(s_o - station - length, v_along, "leader"))

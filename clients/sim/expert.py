@@ -61,6 +61,11 @@ class ExpertConfig:
     horizon_s: float = 4.0  # conflict prediction horizon
     conflict_m: float = 3.5  # centres this close at the same predicted time would collide (< lane spacing 4 m)
     vehicle_length_m: float = 5.0  # highway-env's vehicles
+    # Two rules added after the shipped `drive` weights were trained (2026-12-18; docs/drive_model.md): a car ahead
+    # in the next lane whose lane ends is followed before it merges (conflicts.py), and a car overlapping the ego
+    # lengthwise is named "alongside". Off, the expert labels exactly as it did for the shipped weights' data.
+    merging_leaders: bool = True
+    name_alongside: bool = True
 
 
 def reply(route: np.ndarray, speed_wps: np.ndarray, text: str, mode: str) -> dict[str, Any]:
@@ -149,7 +154,7 @@ class Expert(_RouteDriver):
         along = ROUTE_SPACING_M * np.arange(1, ROUTE_POINTS + 1)
         path = world_to_ego(np.stack([route.point_at(station + d) for d in along]), xy, heading)  # (20, 2)
         wps = world_to_ego(np.stack([route.point_at(station + d) for d in distances]), xy, heading)  # (10, 2)
-        text = commentary(why, v, obstacles)
+        text = commentary(why, v, obstacles, alongside=c.name_alongside)
         if held is not None and (why != "obstacle" or min(obstacles, key=lambda o: o.gap_m).name == LANE_END):
             text = f"Waiting for a gap to change lanes at {v:.0f} m/s."
         return reply(path, wps, text, obs.get("mode", "direct"))
@@ -330,13 +335,13 @@ def curve_speed_limit(route: Route, lateral_accel: float) -> np.ndarray:
     return np.sqrt(lateral_accel / np.maximum(curvature, 1e-4))
 
 
-def commentary(why: str, v: float, obstacles: list[Obstacle]) -> str:
+def commentary(why: str, v: float, obstacles: list[Obstacle], *, alongside: bool = True) -> str:
     """SimLingo-style commentary from the privileged state: what the ego does and why."""
     if why == "obstacle" and obstacles:
         o = min(obstacles, key=lambda o: o.gap_m)
         if o.kind == "crossing":
             return f"Yielding to the crossing {o.name}, {o.gap_m:.0f} m ahead."
-        if o.gap_m < 0.5:  # it overlaps the ego lengthwise (a ramp or adjacent car alongside), not "-5 m away"
+        if alongside and o.gap_m < 0.5:  # it overlaps the ego lengthwise (a ramp or next-lane car), not "-5 m away"
             return f"Slowing down for the {o.name} alongside."
         return f"Slowing down for the {o.name} ahead, {o.gap_m:.0f} m away."
     if why == "curve":

@@ -37,6 +37,24 @@ def _view_option(parser: argparse.ArgumentParser) -> None:
                              "candidate to measure before shipping it) [the preset's]")
 
 
+EXPERTS = ("shipped", "latest")
+
+
+def _expert_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--expert", choices=EXPERTS, default="shipped",
+                        help="the labelling expert: shipped = the rules the shipped weights' data were labelled by; "
+                             "latest = with the merging-leader and 'alongside' rules (clients/sim/expert.py "
+                             "ExpertConfig; docs/drive_model.md) [shipped]")
+
+
+def _expert(name: str):
+    """An --expert choice → the labelling expert's ExpertConfig."""
+    from bluevla.clients.sim.expert import ExpertConfig
+    from bluevla.models.toolkit.drive_ship import SHIPPED_LABELS
+
+    return SHIPPED_LABELS if name == "shipped" else ExpertConfig()
+
+
 def _config(name: str, camera_view: str | None):
     """The preset, in `camera_view` when one is given."""
     import dataclasses
@@ -66,6 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="DAgger: this trained backbone (preset or directory) drives, the expert labels [the expert "
                         "drives, with perturbations]")
     _view_option(c)
+    _expert_option(c)
     c.add_argument("--no-progress", dest="progress", action="store_false")
     c.set_defaults(func=_collect)
 
@@ -105,6 +124,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
     _view_option(r)
+    _expert_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
     r.set_defaults(func=_reproduce)
 
@@ -122,8 +142,9 @@ def _collect(args: argparse.Namespace) -> int:
 
     cfg = _config(args.backbone, args.camera_view)
     summary = collect(args.scenarios.split(","), args.seeds, args.out, cfg.camera_size, workers=args.workers,
-                      driver=args.driver, progress=args.progress, camera_view=cfg.camera_view)
-    keys = ("camera_hw", "camera_view", "seeds", "driver", "frames", "scenarios")
+                      driver=args.driver, progress=args.progress, camera_view=cfg.camera_view,
+                      expert=_expert(args.expert))
+    keys = ("camera_hw", "camera_view", "seeds", "driver", "expert", "frames", "scenarios")
     print(json.dumps({k: summary[k] for k in keys}, indent=2))
     return 0
 
@@ -147,7 +168,8 @@ def _print_summary(summary: dict) -> int:
 
 
 def _recipe(args: argparse.Namespace):
-    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets)."""
+    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets,
+    the labelling expert)."""
     import dataclasses
 
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
@@ -163,7 +185,7 @@ def _recipe(args: argparse.Namespace):
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:
         recipe = dataclasses.replace(recipe, train_seeds=tuple(args.seeds))
-    return dataclasses.replace(recipe, train=train)
+    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert))
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -123,12 +123,13 @@ def shard_name(scenario: str, seed: int) -> str:
 
 
 def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, int], noise: dict[str, Any],
-                driver: str | None = None, camera_view: str = "world") -> dict:
+                driver: str | None = None, camera_view: str = "world", expert: dict[str, Any] | None = None) -> dict:
     """Drive route `episode = seed` of `scenario` with traffic `seed`; write its shard; return a summary row.
     `driver`: a backbone (preset or directory) that drives while the expert labels (DAgger); None: the expert.
-    `camera_view`: the frames' view (clients/sim/camera.py), the backbone's `camera_view`."""
+    `camera_view`: the frames' view (clients/sim/camera.py), the backbone's `camera_view`. `expert`: the labelling
+    expert's ExpertConfig fields (None: its defaults)."""
     from bluevla.clients.sim.episode import run_episode
-    from bluevla.clients.sim.expert import Expert
+    from bluevla.clients.sim.expert import Expert, ExpertConfig
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
 
     if seed >= EVAL_SEED_FLOOR:
@@ -136,10 +137,10 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
     sc = get_scenario(scenario)
     episode = seed
     if driver is None:
-        agent = PerturbedExpert(Expert(), NoiseConfig(**noise),
+        agent = PerturbedExpert(Expert(ExpertConfig(**(expert or {}))), NoiseConfig(**noise),
                                 np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
     else:
-        agent = ModelDriven(Expert(), _driving_policy(driver), camera_view)
+        agent = ModelDriven(Expert(ExpertConfig(**(expert or {}))), _driving_policy(driver), camera_view)
     env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6, camera_view=camera_view))
     try:
         out = run_episode(env, sc, episode, seed=seed, mode="direct", route_id=route_id(scenario, episode),
@@ -165,9 +166,10 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
 
 def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,
             workers: int = 1, noise: NoiseConfig | None = None, driver: str | None = None,
-            progress: bool = True, camera_view: str = "world") -> dict[str, Any]:
+            progress: bool = True, camera_view: str = "world", expert: Any = None) -> dict[str, Any]:
     """All (scenario, seed) jobs, `workers` processes at a time; writes `out_dir/collect.json` and returns it.
-    `driver`: see `collect_job` (DAgger with a trained backbone at the wheel)."""
+    `driver`: see `collect_job` (DAgger with a trained backbone at the wheel); `expert`: the labelling expert's
+    ExpertConfig (None: its defaults, the latest rules)."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -176,11 +178,13 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     noise_d = asdict(noise or NoiseConfig())
+    expert_d = asdict(expert) if expert is not None else _default_expert()
     jobs = [(s, seed) for seed in seeds for s in scenarios]
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), unit="route", desc="collect", disable=not progress)
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d, driver, camera_view)
+        futures = [pool.submit(collect_job, s, seed, str(out_dir), tuple(camera_hw), noise_d, driver, camera_view,
+                               expert_d)
                    for s, seed in jobs]
         for f in futures:
             rows.append(f.result())
@@ -193,10 +197,16 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
                    for s in scenarios}
     summary = {"camera_hw": list(camera_hw), "camera_view": camera_view, "seeds": [min(seeds), max(seeds)],
                "driver": driver or "expert",
-               "noise": noise_d if driver is None else None,
+               "noise": noise_d if driver is None else None, "expert": expert_d,
                "frames": sum(r["frames"] for r in rows), "scenarios": by_scenario, "jobs": rows}
     (out_dir / "collect.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _default_expert() -> dict[str, Any]:
+    from bluevla.clients.sim.expert import ExpertConfig
+
+    return asdict(ExpertConfig())
 
 
 def load_shards(data_dir: str | Path | list[str | Path], camera_view: str | None = None) -> dict[str, np.ndarray]:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from bluevla.clients.sim.expert import ExpertConfig
 from bluevla.models.backbone import load_backbone_dir, save_backbone
 from bluevla.models.config import BackboneConfig
 from bluevla.models.toolkit.drive_data import NoiseConfig, collect, load_shards, shard_name
@@ -35,6 +36,12 @@ class Recipe:
     val_seeds: tuple[int, ...] = (90, 91, 92, 93)
     train: TrainConfig = field(default_factory=lambda: TrainConfig(
         steps=2000, batch_size=16, lr=1e-3, warmup_steps=100, seed=0, log_every=25))
+    # the labelling expert: the shipped weights' data were labelled before the merging-leader and "alongside"
+    # rules (ExpertConfig); `reproduce --expert latest` collects with them (measured: docs/drive_model.md)
+    expert: ExpertConfig = field(default_factory=lambda: SHIPPED_LABELS)
+
+
+SHIPPED_LABELS = ExpertConfig(merging_leaders=False, name_alongside=False)
 
 
 SHIPPED_RECIPE = Recipe()
@@ -93,10 +100,10 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
     work_dir = Path(work_dir)
     for name, seeds in (("val", recipe.val_seeds), ("data", recipe.train_seeds)):
         folder = work_dir / name
-        if _collected(folder, recipe.scenarios, seeds, cfg.camera_size, cfg.camera_view):
+        if _collected(folder, recipe.scenarios, seeds, cfg.camera_size, cfg.camera_view, recipe.expert):
             continue
         collect(list(recipe.scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress,
-                camera_view=cfg.camera_view)
+                camera_view=cfg.camera_view, expert=recipe.expert)
     summary = run_training(cfg, work_dir / "data", work_dir / "val", out_dir, recipe.train,
                            log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
     summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train)}
@@ -105,13 +112,14 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
 
 
 def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...], camera_hw: tuple[int, int],
-               camera_view: str) -> bool:
+               camera_view: str, expert: ExpertConfig = SHIPPED_LABELS) -> bool:
     """Whether `folder` holds a finished expert collection (collect.json is written last) of exactly these routes,
-    at this camera size and view and the default perturbation noise."""
+    at this camera size and view, labelled by this expert, with the default perturbation noise."""
     path = folder / "collect.json"
     if not path.is_file():
         return False
     done = json.loads(path.read_text())
     same = (done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
-            and done.get("camera_hw") == list(camera_hw) and done.get("camera_view", "world") == camera_view)
+            and done.get("camera_hw") == list(camera_hw) and done.get("camera_view", "world") == camera_view
+            and done.get("expert") == dataclasses.asdict(expert))
     return same and all((folder / shard_name(s, seed)).is_file() for s in scenarios for seed in seeds)

@@ -12,7 +12,7 @@ pytest.importorskip("highway_env")
 
 from bluevla.clients.controller import desired_speed  # noqa: E402
 from bluevla.clients.sim.conflicts import Obstacle  # noqa: E402
-from bluevla.clients.sim.expert import Expert, LaneKeeper, commentary  # noqa: E402
+from bluevla.clients.sim.expert import Expert, ExpertConfig, LaneKeeper, commentary  # noqa: E402
 from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env  # noqa: E402
 
 CAMERA = (64, 128)
@@ -164,6 +164,9 @@ def test_commentary_names_the_nearest_obstacle_and_a_car_alongside_is_not_a_nega
     assert commentary("obstacle", 24.0, [ahead]) == "Slowing down for the car ahead, 14 m away."
     assert commentary("obstacle", 24.0, [ahead, alongside]) == "Slowing down for the car alongside."
     assert commentary("curve", 7.4, [ahead]) == "Slowing down for the bend at 7 m/s."
+    # the shipped weights' labels (ExpertConfig(name_alongside=False)) kept the old wording
+    old = commentary("obstacle", 24.0, [ahead, alongside], alongside=False)
+    assert old == "Slowing down for the car ahead, -5 m away."
 
 
 def test_expert_follows_a_car_on_the_ending_acceleration_lane_before_it_merges_and_not_one_whose_lane_goes_on():
@@ -174,8 +177,9 @@ def test_expert_follows_a_car_on_the_ending_acceleration_lane_before_it_merges_a
     from bluevla.clients.sim.conflicts import metres_to_lane_end
 
     replies = {}
-    for lane, speed in ((("b", "c", 2), 20.0), (("b", "c", 0), 20.0), (("b", "c", 2), 5.0)):
-        expert = Expert()
+    for lane, speed, rule in ((("b", "c", 2), 20.0, True), (("b", "c", 0), 20.0, True), (("b", "c", 2), 5.0, True),
+                              (("b", "c", 2), 20.0, False)):
+        expert = Expert(ExpertConfig(merging_leaders=rule))
         env, u = _started(expert, "merge", vehicles_count=0)
         try:
             network = u.road.network
@@ -186,13 +190,14 @@ def test_expert_follows_a_car_on_the_ending_acceleration_lane_before_it_merges_a
             _put(u, u.vehicle, ("a", "b", 1), 215.0, 28.0)
             _put(u, car, lane, 250.0, speed)
             expert.begin(u, SCENARIOS["merge"].plan(u, 0))  # the ego's station where it now is
-            replies[lane[2], speed] = expert.infer({})
+            replies[lane[2], speed, rule] = expert.infer({})
         finally:
             env.close()
-    assert replies[2, 20.0]["text"] == "Slowing down for the car ahead, 30 m away."
-    assert desired_speed(replies[2, 20.0]["speed_wps"]) < 25.0
-    assert replies[0, 20.0]["text"].startswith("Keeping the lane")
-    assert replies[2, 5.0]["text"].startswith("Keeping the lane")
+    assert replies[2, 20.0, True]["text"] == "Slowing down for the car ahead, 30 m away."
+    assert desired_speed(replies[2, 20.0, True]["speed_wps"]) < 25.0
+    assert replies[0, 20.0, True]["text"].startswith("Keeping the lane")
+    assert replies[2, 5.0, True]["text"].startswith("Keeping the lane")
+    assert replies[2, 20.0, False]["text"].startswith("Keeping the lane")  # the shipped weights' labels: no rule
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))

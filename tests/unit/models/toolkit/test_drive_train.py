@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from bluevla.clients.sim.expert import ExpertConfig
 from bluevla.models.backbone import build_backbone, load_backbone_dir
 from bluevla.models.config import DRIVE, LanguageConfig, VisionConfig
 from bluevla.models.default_gate import _NoGate
@@ -255,6 +256,8 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert not _collected(work / "val", ("merge",), recipe.val_seeds, hw, view)
     assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, (64, 128), view)  # another camera
     assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw, "world")  # another view
+    assert json.loads((work / "data" / "collect.json").read_text())["expert"]["merging_leaders"] is False
+    assert not _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw, view, ExpertConfig())  # labels
     # shards rendered in one view are refused by a backbone that expects another
     assert str(load_shards(work / "data", "ego_forward")["text"][0])
     with pytest.raises(ValueError, match="camera view"):
