@@ -22,6 +22,7 @@ text (n,) unicode, perturbed (n,) bool, frame (n,) int32; plus scalars scenario,
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,11 @@ class NoiseConfig:
     max_steps: int = 15  # ... to 3 s
     lateral_m: float = 1.2  # largest sideways shift of the executed route, metres
     speed_frac: float = 0.2  # largest relative change of the executed speed waypoints
+
+
+def template(text: str) -> str:
+    """The commentary with its numbers masked: which sentence (reason) it is, whatever the values."""
+    return re.sub(r"\d+(\.\d+)?", "#", text.strip())
 
 
 def label_row(obs: dict, clean: dict, *, perturbed: bool) -> dict[str, Any]:

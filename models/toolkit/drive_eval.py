@@ -10,23 +10,19 @@ scenario.
 
 from __future__ import annotations
 
-import re
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bluevla.models.toolkit.drive_data import template
+
 
 def token_accuracy(predicted: list[int], expected: list[int]) -> float:
     """Fraction of `expected` positions where `predicted` has the same token."""
     hits = sum(p == e for p, e in zip(predicted, expected))
     return hits / max(len(expected), 1)
-
-
-def template(text: str) -> str:
-    """The commentary with its numbers masked: which sentence (reason) it is, whatever the values."""
-    return re.sub(r"\d+(\.\d+)?", "#", text.strip())
 
 
 def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: int = 200) -> dict[str, Any]:

@@ -159,7 +159,7 @@ MAX_BUCKET_BOOST = 5.0  # no row is drawn more than this many times as often as 
 def action_buckets(data: Dataset) -> np.ndarray:
     """(n,) str: each row's situation, `reason|hard_brake`, `|brake`, `|steady` or `|accel`: the commentary with its
     numbers masked, and the mean acceleration from the current speed to the speed waypoints' last step."""
-    from bluevla.models.toolkit.drive_eval import template
+    from bluevla.models.toolkit.drive_data import template
 
     end_speed = np.linalg.norm(data.speed_wps[:, -1] - data.speed_wps[:, -2], axis=1) / SPEED_WPS_DT_S
     accel = (end_speed - data.speed) / (SPEED_WPS_DT_S * data.speed_wps.shape[1])
