@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from bluevla.clients.sim.expert import ExpertConfig
+
 # Evaluation uses run seed 1000 and up (reports/, docs/simulator.md); training seeds must stay below this.
 EVAL_SEED_FLOOR = 1000
 SCENARIO_IDS = {"highway": 0, "merge": 1, "racetrack": 2, "exit": 3, "intersection": 4, "roundabout": 5}
@@ -135,18 +137,19 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
     `camera_view`: the frames' view (clients/sim/camera.py), the backbone's `camera_view`. `expert`: the labelling
     expert's ExpertConfig fields (None: its defaults)."""
     from bluevla.clients.sim.episode import run_episode
-    from bluevla.clients.sim.expert import Expert, ExpertConfig
+    from bluevla.clients.sim.expert import Expert
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
 
     if seed >= EVAL_SEED_FLOOR:
         raise ValueError(f"collect: training seed {seed} overlaps the evaluation seeds (>= {EVAL_SEED_FLOOR})")
     sc = get_scenario(scenario)
     episode = seed
+    labeller = Expert(ExpertConfig(**(expert or {})))
     if driver is None:
-        agent = PerturbedExpert(Expert(ExpertConfig(**(expert or {}))), NoiseConfig(**noise),
+        agent = PerturbedExpert(labeller, NoiseConfig(**noise),
                                 np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
     else:
-        agent = ModelDriven(Expert(ExpertConfig(**(expert or {}))), _driving_policy(driver), camera_view)
+        agent = ModelDriven(labeller, _driving_policy(driver), camera_view)
     env = make_env(sc, env_config(sc, episode, camera_hw, duration_s=1e6, camera_view=camera_view))
     try:
         out = run_episode(env, sc, episode, seed=seed, mode="direct", route_id=route_id(scenario, episode),
@@ -172,7 +175,7 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
 
 def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,
             workers: int = 1, noise: NoiseConfig | None = None, driver: str | None = None,
-            progress: bool = True, camera_view: str = "world", expert: Any = None) -> dict[str, Any]:
+            progress: bool = True, camera_view: str = "world", expert: ExpertConfig | None = None) -> dict[str, Any]:
     """All (scenario, seed) jobs, `workers` processes at a time; writes `out_dir/collect.json` and returns it.
     `driver`: see `collect_job` (DAgger with a trained backbone at the wheel); `expert`: the labelling expert's
     ExpertConfig (None: its defaults, the latest rules)."""
@@ -184,7 +187,7 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     noise_d = asdict(noise or NoiseConfig())
-    expert_d = asdict(expert) if expert is not None else _default_expert()
+    expert_d = asdict(expert or ExpertConfig())
     jobs = [(s, seed) for seed in seeds for s in scenarios]
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), unit="route", desc="collect", disable=not progress)
@@ -207,12 +210,6 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
                "frames": sum(r["frames"] for r in rows), "scenarios": by_scenario, "jobs": rows}
     (out_dir / "collect.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _default_expert() -> dict[str, Any]:
-    from bluevla.clients.sim.expert import ExpertConfig
-
-    return asdict(ExpertConfig())
 
 
 def load_shards(data_dir: str | Path | list[str | Path], camera_view: str | None = None) -> dict[str, np.ndarray]:
