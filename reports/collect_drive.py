@@ -4,13 +4,18 @@
 Per scenario and mode: success rate, driving score and route completion (from each run's results.json, as
 `bluevla analyze results` computes them), language-activation ratio and latency; the expert and lane keeper from
 reports/sim_fairness.json (same run seed, its first N routes); commentary accuracy (eval_text.json) and bench-model
-latencies (bench.json) when present in OUT_DIR; per route, the routes where direct and language outcomes differ.
+latencies (bench.json) when present in OUT_DIR; per route, the routes where direct and language outcomes differ;
+per scenario and mode, the routes that did not succeed, with their status and composed score (to compare two
+candidates route by route: the same run seed drives the same traffic).
 """
 
 import json
 import sys
 from collections import Counter
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from clients.leaderboard import is_success  # noqa: E402
 
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/drive_eval")
 here = Path(__file__).parent
@@ -36,6 +41,8 @@ for summary_path in sorted(out.glob("*/*/summary.json")):
         "statuses": dict(Counter(r["status"] for r in records)),
         "activation_ratio": summary["activation_ratio"], "client_latency_ms": summary["client_latency_ms"],
         "server_latency_ms": summary["server_latency_ms"],  # the policy alone; client = + queue behind 3 sims
+        "failed_routes": {r["route_id"].rsplit("_", 1)[-1]: [r["status"], round(r["scores"]["score_composed"], 1)]
+                          for r in records if not is_success(r["status"], r["infractions"])},
     }
     for r in records if label == "drive" else ():
         per_route.setdefault(scenario, {}).setdefault(r["route_id"], {})[mode] = r["status"]
