@@ -14,8 +14,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from clients.leaderboard import is_success  # noqa: E402
+from bluevla.clients.leaderboard import is_success
 
 out = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/drive_eval")
 here = Path(__file__).parent
