@@ -65,6 +65,8 @@ def _config(name: str, camera_view: str | None):
     return cfg if camera_view is None else dataclasses.replace(cfg, camera_view=camera_view)
 
 
+EMA_HELP = ("return an exponential moving average of the weights with this decay, e.g. 0.995 (~200 steps); "
+            "the summary gives the held-out losses of both the average and the last step's weights [0: off]")
 BUCKET_HELP = ("draw rare situations more often (drive_train.TrainConfig.bucket_power: 0 uniform within a "
                "scenario, 1 every bucket equally often)")
 
@@ -100,6 +102,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--batch-size", dest="batch_size", type=int, default=8)
     t.add_argument("--lr", type=float, default=5e-4)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--ema", type=float, default=0.0, metavar="DECAY", help=EMA_HELP)
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -121,6 +124,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--train-seed", dest="train_seed", type=int,
                    help="override the recipe's training seed (weights and batch order; the data stay the same): "
                         "retrain on the kept shards to measure the spread between seeds")
+    r.add_argument("--ema", type=float, metavar="DECAY", help="override the recipe's weight average: " + EMA_HELP)
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
     _view_option(r)
@@ -154,7 +158,7 @@ def _train(args: argparse.Namespace) -> int:
     from bluevla.models.toolkit.drive_train import TrainConfig
 
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
-                    warmup_steps=args.warmup, bucket_power=args.bucket_power)
+                    warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
@@ -162,13 +166,13 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _print_summary(summary: dict) -> int:
-    print(json.dumps({k: summary.get(k) for k in ("first", "last", "validation", "gate", "weights_mb",
-                                                   "train_minutes")}, indent=2))
+    keys = ("first", "last", "validation", "validation_last_step", "gate", "weights_mb", "train_minutes")
+    print(json.dumps({k: summary[k] for k in keys if k in summary}, indent=2))
     return 0
 
 
 def _recipe(args: argparse.Namespace):
-    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets,
+    """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets, EMA,
     the labelling expert)."""
     import dataclasses
 
@@ -181,6 +185,8 @@ def _recipe(args: argparse.Namespace):
         train = dataclasses.replace(train, seed=args.train_seed)
     if args.bucket_power is not None:
         train = dataclasses.replace(train, bucket_power=args.bucket_power)
+    if args.ema is not None:
+        train = dataclasses.replace(train, ema_decay=args.ema)
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:

@@ -47,6 +47,9 @@ class TrainConfig:
     # scenario's draws proportional to n ** (1 - bucket_power). 0: uniform within the scenario; 1: buckets equal.
     bucket_power: float = 0.0
     seed: int = 0
+    # The weights returned are an exponential moving average of the trained ones with this decay (0: the last step's
+    # weights). Warm-up: the decay at step t is min(ema_decay, (1 + t) / (10 + t)), so early steps do not linger.
+    ema_decay: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -214,6 +217,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=c.lr, betas=(0.9, 0.95))
     order = batch_order(data, c)
+    params = [p for p in model.parameters() if p.requires_grad]
+    ema = [p.detach().clone() for p in params] if c.ema_decay > 0 else None
     log = log_path.open("w") if log_path is not None else None
     started = time.perf_counter()
     first = last = None
@@ -231,6 +236,10 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             loss.total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
             opt.step()
+            if ema is not None:
+                with torch.no_grad():
+                    decay = min(c.ema_decay, (1 + step) / (10 + step))
+                    torch._foreach_lerp_(ema, [p.detach() for p in params], 1 - decay)
             row = _row(step, loss, lr, started)
             first = first or row
             last = row
@@ -246,6 +255,12 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     model.eval().requires_grad_(False)
     summary = {"config": {**asdict(c), "bf16_autocast": bf16}, "train_frames": len(data), "first": first,
                "last": last, "train_minutes": round((time.perf_counter() - started) / 60, 2)}
+    if ema is not None:
+        if val is not None and len(val):
+            summary["validation_last_step"] = evaluate(model, make, val, 256, c.batch_size)
+        with torch.no_grad():
+            for p, e in zip(params, ema):
+                p.copy_(e)
     if val is not None and len(val):
         summary["validation"] = evaluate(model, make, val, 256, c.batch_size)
     model.eval().requires_grad_(False)

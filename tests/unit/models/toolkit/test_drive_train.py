@@ -174,6 +174,23 @@ def test_a_commentarys_template_is_its_reason_whatever_the_numbers():
     assert template("Slowing down for the bend at 9 m/s.") != template("Slowing down for the car ahead, 9 m away.")
 
 
+def test_a_weight_average_is_returned_without_changing_the_training_it_follows():
+    data = toy_dataset()
+    config = TrainConfig(steps=8, batch_size=8, lr=3e-3, warmup_steps=2, seed=0, bf16_autocast=False,
+                         balance_scenarios=False)
+    last, plain = train(SMALL, data, config, progress=False, val=data)
+    averaged, summary = train(SMALL, data, dataclasses.replace(config, ema_decay=0.9), progress=False, val=data)
+    assert summary["last"]["loss"] == plain["last"]["loss"]  # the same optimisation: the average is only a shadow
+    assert summary["validation_last_step"] == plain["validation"]
+    assert summary["validation"] != plain["validation"]
+    # the average of the 8 steps' weights with warm-up decays min(0.9, (1+t)/(10+t)), recomputed from scratch here
+    fresh = build_backbone(dataclasses.replace(SMALL, seed=0))
+    name, start = next((n, p.detach().clone()) for n, p in fresh.named_parameters() if p.ndim >= 2)
+    got, final = dict(averaged.named_parameters())[name], dict(last.named_parameters())[name]
+    assert not torch.equal(got, final)
+    assert (got - start).norm() < (final - start).norm()  # it lags behind the last step, toward the start
+
+
 def test_a_dagger_round_goes_on_from_the_given_weights_and_refuses_another_shape():
     data = toy_dataset()
     config = TrainConfig(steps=6, batch_size=8, lr=3e-3, warmup_steps=2, seed=0, bf16_autocast=False,
@@ -307,7 +324,9 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
 
     base = ["train-backbone", "reproduce", "--work", "w", "--out", "o"]
     assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
-    recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5"]))
-    assert (recipe.train.seed, recipe.train.steps, recipe.train.bucket_power) == (3, 50, 0.5)
+    recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5",
+                                                "--ema", "0.99"]))
+    assert (recipe.train.seed, recipe.train.steps, recipe.train.bucket_power, recipe.train.ema_decay) == (3, 50, 0.5,
+                                                                                                           0.99)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
