@@ -29,6 +29,7 @@ WRECK_CLEAR_S = 2.0  # simulated seconds a crashed traffic vehicle stays on the 
 def make_env(env_id: str, config: dict[str, Any], *, patch_rewards: bool = False) -> Any:
     """A highway-env environment rendering RGB arrays. Raises RuntimeError if the `sim` extra is missing."""
     _private_runtime_dir()
+    _keep_default_signals()
     try:
         import highway_env  # noqa: F401  (registers the environments)
     except ImportError as exc:
@@ -106,6 +107,15 @@ def _private_runtime_dir() -> None:
         path = tempfile.mkdtemp(prefix="bluevla-sdl-")  # mode 0700
         os.environ["XDG_RUNTIME_DIR"] = path
         atexit.register(shutil.rmtree, path, ignore_errors=True)
+
+
+def _keep_default_signals() -> None:
+    """SDL (pygame's display, which highway-env initialises to render) installs its own SIGINT and SIGTERM handlers
+    that only queue a quit event nobody polls: `bluevla sim` then outlives a SIGTERM (kill, a timeout, a job
+    scheduler) and runs on against a server that is gone. Ask SDL to leave the signals to Python."""
+    import os
+
+    os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 
 def _env_class(env_id: str) -> type:

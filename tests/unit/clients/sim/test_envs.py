@@ -63,3 +63,25 @@ def test_crashed_traffic_is_towed_after_a_while_and_the_ego_stays():
         assert wreck not in u.road.vehicles and u.vehicle in u.road.vehicles
     finally:
         env.close()
+
+
+def test_a_rendering_sim_process_still_ends_on_sigterm(tmp_path):
+    """pygame's SDL swallows SIGTERM by default (it queues a quit event nobody reads): a `bluevla sim` once ran on
+    for over 25 s after `kill`. The process below renders as the sim does, says so, then waits; SIGTERM must end it."""
+    import signal
+    import subprocess
+    import sys
+
+    script = ("from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env\n"
+              "env = make_env(SCENARIOS['highway'], env_config(SCENARIOS['highway'], 0, (64, 128), duration_s=1e6))\n"
+              "env.reset(seed=0); env.render(); print('rendered', flush=True)\n"
+              "import time; time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == "rendered"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == -signal.SIGTERM
+    finally:
+        proc.kill()
+        proc.wait()
