@@ -124,6 +124,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--train-seed", dest="train_seed", type=int,
                    help="override the recipe's training seed (weights and batch order; the data stay the same): "
                         "retrain on the kept shards to measure the spread between seeds")
+    r.add_argument("--lr", type=float, help="override the recipe's peak learning rate")
+    r.add_argument("--warmup", type=int, help="override the recipe's linear warm-up steps")
     r.add_argument("--ema", type=float, metavar="DECAY", help="override the recipe's weight average: " + EMA_HELP)
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
@@ -173,7 +175,7 @@ def _print_summary(summary: dict) -> int:
 
 def _recipe(args: argparse.Namespace):
     """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets, EMA,
-    the labelling expert)."""
+    learning rate, warm-up, the labelling expert)."""
     import dataclasses
 
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
@@ -187,6 +189,10 @@ def _recipe(args: argparse.Namespace):
         train = dataclasses.replace(train, bucket_power=args.bucket_power)
     if args.ema is not None:
         train = dataclasses.replace(train, ema_decay=args.ema)
+    if args.lr is not None:
+        train = dataclasses.replace(train, lr=args.lr)
+    if args.warmup is not None:
+        train = dataclasses.replace(train, warmup_steps=args.warmup)
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:

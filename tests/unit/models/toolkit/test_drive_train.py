@@ -325,8 +325,9 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
     base = ["train-backbone", "reproduce", "--work", "w", "--out", "o"]
     assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
     recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5",
-                                                "--ema", "0.99"]))
-    assert (recipe.train.seed, recipe.train.steps, recipe.train.bucket_power, recipe.train.ema_decay) == (3, 50, 0.5,
-                                                                                                           0.99)
+                                                "--ema", "0.99", "--lr", "5e-4", "--warmup", "200"]))
+    train = recipe.train
+    assert (train.seed, train.steps, train.bucket_power, train.ema_decay, train.lr, train.warmup_steps) == (
+        3, 50, 0.5, 0.99, 5e-4, 200)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
