@@ -181,18 +181,9 @@ def _recipe(args: argparse.Namespace):
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
 
     recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
-    if args.steps is not None:
-        train = dataclasses.replace(train, steps=args.steps)
-    if args.train_seed is not None:
-        train = dataclasses.replace(train, seed=args.train_seed)
-    if args.bucket_power is not None:
-        train = dataclasses.replace(train, bucket_power=args.bucket_power)
-    if args.ema is not None:
-        train = dataclasses.replace(train, ema_decay=args.ema)
-    if args.lr is not None:
-        train = dataclasses.replace(train, lr=args.lr)
-    if args.warmup is not None:
-        train = dataclasses.replace(train, warmup_steps=args.warmup)
+    overrides = {"steps": args.steps, "seed": args.train_seed, "bucket_power": args.bucket_power,
+                 "ema_decay": args.ema, "lr": args.lr, "warmup_steps": args.warmup}
+    train = dataclasses.replace(train, **{k: v for k, v in overrides.items() if v is not None})
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:
