@@ -15,7 +15,7 @@ import numpy as np
 
 from bluevla.models import load_policy
 from bluevla.models.toolkit.drive_data import load_shards
-from bluevla.models.toolkit.drive_train import make_dataset
+from bluevla.models.toolkit.drive_train import SPEED_WPS_DT_S, make_dataset
 from bluevla.models.types import Frame
 
 SHIFT_M_S = 3.0
@@ -23,7 +23,7 @@ SHIFT_M_S = 3.0
 
 def end_speed(speed_wps) -> float:
     wps = np.asarray(speed_wps).reshape(-1, 2)
-    return float(np.linalg.norm(wps[-1] - wps[-2]) / 0.25)
+    return float(np.linalg.norm(wps[-1] - wps[-2]) / SPEED_WPS_DT_S)
 
 
 def slopes(policy, data, rows) -> list[float]:

@@ -217,8 +217,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=c.lr, betas=(0.9, 0.95))
     order = batch_order(data, c)
-    params = [p for p in model.parameters() if p.requires_grad]
-    ema = [p.detach().clone() for p in params] if c.ema_decay > 0 else None
+    params = [p.detach() for p in model.parameters()]  # views of the trained weights, for the average
+    ema = [p.clone() for p in params] if c.ema_decay > 0 else None
     log = log_path.open("w") if log_path is not None else None
     started = time.perf_counter()
     first = last = None
@@ -237,9 +237,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
             opt.step()
             if ema is not None:
-                with torch.no_grad():
-                    decay = min(c.ema_decay, (1 + step) / (10 + step))
-                    torch._foreach_lerp_(ema, [p.detach() for p in params], 1 - decay)
+                decay = min(c.ema_decay, (1 + step) / (10 + step))
+                torch._foreach_lerp_(ema, params, 1 - decay)
             row = _row(step, loss, lr, started)
             first = first or row
             last = row
@@ -258,9 +257,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     if ema is not None:
         if val is not None and len(val):
             summary["validation_last_step"] = evaluate(model, make, val, 256, c.batch_size)
-        with torch.no_grad():
-            for p, e in zip(params, ema):
-                p.copy_(e)
+        torch._foreach_copy_(params, ema)
     if val is not None and len(val):
         summary["validation"] = evaluate(model, make, val, 256, c.batch_size)
     model.eval().requires_grad_(False)
