@@ -67,6 +67,8 @@ def _config(name: str, camera_view: str | None):
 
 EMA_HELP = ("return an exponential moving average of the weights with this decay, e.g. 0.995 (~200 steps); "
             "the summary gives the held-out losses of both the average and the last step's weights [0: off]")
+NOISE_HELP = ("std (m/s) of Gaussian noise on the speed in the training prompts, so the speed targets lean on the "
+              "scene rather than on the current speed (drive_train.TrainConfig.prompt_speed_noise)")
 BUCKET_HELP = ("draw rare situations more often (drive_train.TrainConfig.bucket_power: 0 uniform within a "
                "scenario, 1 every bucket equally often)")
 
@@ -103,6 +105,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--lr", type=float, default=5e-4)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--ema", type=float, default=0.0, metavar="DECAY", help=EMA_HELP)
+    t.add_argument("--prompt-speed-noise", dest="prompt_speed_noise", type=float, default=0.0, metavar="M_S",
+                   help=NOISE_HELP + " [0]")
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -127,6 +131,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--lr", type=float, help="override the recipe's peak learning rate")
     r.add_argument("--warmup", type=int, help="override the recipe's linear warm-up steps")
     r.add_argument("--ema", type=float, metavar="DECAY", help="override the recipe's weight average: " + EMA_HELP)
+    r.add_argument("--prompt-speed-noise", dest="prompt_speed_noise", type=float, metavar="M_S",
+                   help="override the recipe's " + NOISE_HELP)
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
     _view_option(r)
@@ -160,7 +166,8 @@ def _train(args: argparse.Namespace) -> int:
     from bluevla.models.toolkit.drive_train import TrainConfig
 
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
-                    warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema)
+                    warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema,
+                    prompt_speed_noise=args.prompt_speed_noise)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
@@ -175,14 +182,15 @@ def _print_summary(summary: dict) -> int:
 
 def _recipe(args: argparse.Namespace):
     """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets, EMA,
-    learning rate, warm-up, the labelling expert)."""
+    learning rate, warm-up, prompt-speed noise, the labelling expert)."""
     import dataclasses
 
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
 
     recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
     overrides = {"steps": args.steps, "seed": args.train_seed, "bucket_power": args.bucket_power,
-                 "ema_decay": args.ema, "lr": args.lr, "warmup_steps": args.warmup}
+                 "ema_decay": args.ema, "lr": args.lr, "warmup_steps": args.warmup,
+                 "prompt_speed_noise": args.prompt_speed_noise}
     train = dataclasses.replace(train, **{k: v for k, v in overrides.items() if v is not None})
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))

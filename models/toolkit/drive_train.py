@@ -50,6 +50,10 @@ class TrainConfig:
     # The weights returned are an exponential moving average of the trained ones with this decay (0: the last step's
     # weights). Warm-up: the decay at step t is min(ema_decay, (1 + t) / (10 + t)), so early steps do not linger.
     ema_decay: float = 0.0
+    # Std (m/s) of Gaussian noise on the speed written in the training prompts (clipped at 0; validation prompts stay
+    # exact). One frame cannot show motion, so the prompt is the only speed cue, and a model that leans on it keeps
+    # whatever speed it has (behaviour cloning's inertia problem): blurring it pushes the speed targets onto the scene.
+    prompt_speed_noise: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -89,10 +93,17 @@ def split(data: Dataset, val_seeds_from: int) -> tuple[Dataset, Dataset]:
 class SampleMaker:
     """Dataset rows → tokenised `Sample`s, exactly as the policy would build the prompt for that frame."""
 
-    def __init__(self, model: SimLingoBackbone):
+    def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, seed: int = 0):
         self.model, self.cfg = model, model.cfg
         self.prompts = PromptBuilder(model.tokenizer)
         self._text_cache: dict[str, torch.Tensor] = {}
+        self.speed_noise = speed_noise  # `TrainConfig.prompt_speed_noise`; 0 builds the policy's exact prompts
+        self._rng = np.random.default_rng([seed, 1])  # its own stream: the batch order's stays unchanged
+
+    def prompt_speed(self, speed: float) -> float:
+        if not self.speed_noise:
+            return speed
+        return max(0.0, speed + float(self._rng.normal(0.0, self.speed_noise)))
 
     def text_ids(self, text: str) -> torch.Tensor:
         ids = self._text_cache.get(text)
@@ -105,9 +116,10 @@ class SampleMaker:
         cfg = self.cfg
         tiles = preprocess(data.images[i], tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
                            crop_bottom_fraction=cfg.crop_bottom_fraction, jpeg_quality=cfg.jpeg_quality)
+        speed = self.prompt_speed(float(data.speed[i]))
         return Sample(
             pixels=torch.from_numpy(tiles.pixels),
-            prompt_ids=self.prompts.ids(float(data.speed[i]), len(tiles.pixels) * cfg.tokens_per_tile),
+            prompt_ids=self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile),
             target_points=torch.from_numpy(np.asarray(data.target_points[i], np.float32)),
             text_ids=self.text_ids(str(data.text[i])),
             route=torch.from_numpy(np.asarray(data.route[i], np.float32)),
@@ -211,7 +223,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
         raise ValueError(f"init: its config ({init.cfg.name}) differs from the preset being trained ({cfg.name})")
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
-    make = SampleMaker(model)
+    make = SampleMaker(model, speed_noise=c.prompt_speed_noise, seed=c.seed)
+    exact = SampleMaker(model)  # validation sees the prompts the policy builds
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
@@ -256,9 +269,9 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
                "last": last, "train_minutes": round((time.perf_counter() - started) / 60, 2)}
     if ema is not None:
         if val is not None and len(val):
-            summary["validation_last_step"] = evaluate(model, make, val, 256, c.batch_size)
+            summary["validation_last_step"] = evaluate(model, exact, val, 256, c.batch_size)
         torch._foreach_copy_(params, ema)
     if val is not None and len(val):
-        summary["validation"] = evaluate(model, make, val, 256, c.batch_size)
+        summary["validation"] = evaluate(model, exact, val, 256, c.batch_size)
     model.eval().requires_grad_(False)
     return model, summary

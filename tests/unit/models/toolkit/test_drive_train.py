@@ -16,6 +16,7 @@ from bluevla.models.config import DRIVE, LanguageConfig, VisionConfig
 from bluevla.models.default_gate import _NoGate
 from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
+from bluevla.models.prompt import PromptBuilder
 from bluevla.models.toolkit.drive_batch import layout, packed_forward
 from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
 from bluevla.models.toolkit.drive_eval import _by_scenario, template, token_accuracy
@@ -85,6 +86,23 @@ def test_packed_pass_equals_the_inference_path():
     assert torch.allclose(hidden[0, t:t + q], pre.query_hidden, atol=1e-5)
     assert torch.allclose(hidden[0, t + q:t + q + n_text - 1], text_hidden, atol=1e-5)
     assert torch.allclose(hidden[0, t + q + n_text:t + 2 * q + n_text], lang_queries, atol=1e-5)
+
+
+def test_prompt_speed_noise_blurs_only_the_training_prompts_reproducibly():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(4)
+    exact = SampleMaker(model)
+    sample = exact(data, 0)
+    n_image = len(sample.pixels) * model.cfg.tokens_per_tile
+    assert torch.equal(sample.prompt_ids, PromptBuilder(model.tokenizer).ids(float(data.speed[0]), n_image))
+    noisy, again = (SampleMaker(model, speed_noise=3.0, seed=7) for _ in range(2))
+    speeds = [noisy.prompt_speed(10.0) for _ in range(200)]
+    assert speeds == [again.prompt_speed(10.0) for _ in range(200)]  # seeded: reproduce rebuilds the same weights
+    assert 2.5 < np.std(speeds) < 3.5 and abs(np.mean(speeds) - 10.0) < 0.6
+    assert min(noisy.prompt_speed(0.5) for _ in range(200)) == 0.0  # clipped: no negative speed is ever written
+    assert any(not torch.equal(noisy(data, i).prompt_ids, exact(data, i).prompt_ids) for i in range(4))
+    assert all(torch.equal(exact(data, i).prompt_ids, SampleMaker(model)(data, i).prompt_ids) for i in range(4))
 
 
 def test_a_few_steps_make_every_loss_fall():
@@ -325,9 +343,10 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
     base = ["train-backbone", "reproduce", "--work", "w", "--out", "o"]
     assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
     recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5",
-                                                "--ema", "0.99", "--lr", "5e-4", "--warmup", "200"]))
+                                                "--ema", "0.99", "--lr", "5e-4", "--warmup", "200",
+                                                "--prompt-speed-noise", "4"]))
     train = recipe.train
-    assert (train.seed, train.steps, train.bucket_power, train.ema_decay, train.lr, train.warmup_steps) == (
-        3, 50, 0.5, 0.99, 5e-4, 200)
+    assert (train.seed, train.steps, train.bucket_power, train.ema_decay, train.lr, train.warmup_steps,
+            train.prompt_speed_noise) == (3, 50, 0.5, 0.99, 5e-4, 200, 4.0)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
