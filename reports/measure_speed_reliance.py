@@ -15,24 +15,20 @@ import numpy as np
 
 from bluevla.models import load_policy
 from bluevla.models.toolkit.drive_data import load_shards
-from bluevla.models.toolkit.drive_train import SPEED_WPS_DT_S, make_dataset
+from bluevla.models.toolkit.drive_train import end_speed, make_dataset
 from bluevla.models.types import Frame
 
 SHIFT_M_S = 3.0
-
-
-def end_speed(speed_wps) -> float:
-    wps = np.asarray(speed_wps).reshape(-1, 2)
-    return float(np.linalg.norm(wps[-1] - wps[-2]) / SPEED_WPS_DT_S)
 
 
 def slopes(policy, data, rows) -> list[float]:
     out = []
     for i in rows:
         v, tp = float(data.speed[i]), data.target_points[i].astype(np.float32)
-        low, high = (end_speed(policy.infer(Frame(data.images[i], max(v + d, 0.0), tp, mode="direct")).speed_wps)
-                     for d in (-SHIFT_M_S, SHIFT_M_S))
-        out.append((high - low) / (2 * SHIFT_M_S))
+        wps = [policy.infer(Frame(data.images[i], max(v + d, 0.0), tp, mode="direct")).speed_wps
+               for d in (-SHIFT_M_S, SHIFT_M_S)]
+        low, high = end_speed(np.reshape(wps, (2, -1, 2)))
+        out.append(float(high - low) / (2 * SHIFT_M_S))
     return out
 
 

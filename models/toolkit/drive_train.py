@@ -171,13 +171,18 @@ HARD_BRAKE_M_S2 = 3.0  # ... and beyond which it brakes hard (the expert's last-
 MAX_BUCKET_BOOST = 5.0  # no row is drawn more than this many times as often as under uniform sampling in its scenario
 
 
+def end_speed(speed_wps: np.ndarray) -> np.ndarray:
+    """Speed (m/s) over the last step of speed waypoints (..., n, 2): the speed the action ends at."""
+    speed_wps = np.asarray(speed_wps)
+    return np.linalg.norm(speed_wps[..., -1, :] - speed_wps[..., -2, :], axis=-1) / SPEED_WPS_DT_S
+
+
 def action_buckets(data: Dataset) -> np.ndarray:
     """(n,) str: each row's situation, `reason|hard_brake`, `|brake`, `|steady` or `|accel`: the commentary with its
     numbers masked, and the mean acceleration from the current speed to the speed waypoints' last step."""
     from bluevla.models.toolkit.drive_data import template
 
-    end_speed = np.linalg.norm(data.speed_wps[:, -1] - data.speed_wps[:, -2], axis=1) / SPEED_WPS_DT_S
-    accel = (end_speed - data.speed) / (SPEED_WPS_DT_S * data.speed_wps.shape[1])
+    accel = (end_speed(data.speed_wps) - data.speed) / (SPEED_WPS_DT_S * data.speed_wps.shape[1])
     kind = np.select([accel < -HARD_BRAKE_M_S2, accel < -ACCEL_BUCKET_M_S2, accel > ACCEL_BUCKET_M_S2],
                      ["hard_brake", "brake", "accel"], "steady")
     return np.array([f"{template(str(t))}|{k}" for t, k in zip(data.text, kind)])
@@ -224,7 +229,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, seed=c.seed)
-    exact = SampleMaker(model)  # validation sees the prompts the policy builds
+    exact = SampleMaker(model) if c.prompt_speed_noise else make  # validation sees the prompts the policy builds
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
