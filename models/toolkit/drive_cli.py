@@ -69,6 +69,8 @@ EMA_HELP = ("return an exponential moving average of the weights with this decay
             "the summary gives the held-out losses of both the average and the last step's weights [0: off]")
 NOISE_HELP = ("std (m/s) of Gaussian noise on the speed in the training prompts, so the speed targets lean on the "
               "scene rather than on the current speed (drive_train.TrainConfig.prompt_speed_noise)")
+NOISE_REL_HELP = ("plus this fraction of the speed as further noise std, e.g. 0.15: blurs fast speeds more than slow "
+                  "ones (drive_train.TrainConfig.prompt_speed_noise_rel)")
 BUCKET_HELP = ("draw rare situations more often (drive_train.TrainConfig.bucket_power: 0 uniform within a "
                "scenario, 1 every bucket equally often)")
 
@@ -107,6 +109,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--ema", type=float, default=0.0, metavar="DECAY", help=EMA_HELP)
     t.add_argument("--prompt-speed-noise", dest="prompt_speed_noise", type=float, default=0.0, metavar="M_S",
                    help=NOISE_HELP + " [0]")
+    t.add_argument("--prompt-speed-noise-rel", dest="prompt_speed_noise_rel", type=float, default=0.0,
+                   metavar="FRAC", help=NOISE_REL_HELP + " [0]")
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -133,6 +137,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--ema", type=float, metavar="DECAY", help="override the recipe's weight average: " + EMA_HELP)
     r.add_argument("--prompt-speed-noise", dest="prompt_speed_noise", type=float, metavar="M_S",
                    help="override the recipe's " + NOISE_HELP)
+    r.add_argument("--prompt-speed-noise-rel", dest="prompt_speed_noise_rel", type=float, metavar="FRAC",
+                   help="override the recipe's " + NOISE_REL_HELP)
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
     _view_option(r)
@@ -167,7 +173,7 @@ def _train(args: argparse.Namespace) -> int:
 
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
                     warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema,
-                    prompt_speed_noise=args.prompt_speed_noise)
+                    prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
@@ -190,7 +196,7 @@ def _recipe(args: argparse.Namespace):
     recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
     overrides = {"steps": args.steps, "seed": args.train_seed, "bucket_power": args.bucket_power,
                  "ema_decay": args.ema, "lr": args.lr, "warmup_steps": args.warmup,
-                 "prompt_speed_noise": args.prompt_speed_noise}
+                 "prompt_speed_noise": args.prompt_speed_noise, "prompt_speed_noise_rel": args.prompt_speed_noise_rel}
     train = dataclasses.replace(train, **{k: v for k, v in overrides.items() if v is not None})
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))

@@ -54,6 +54,10 @@ class TrainConfig:
     # exact). One frame cannot show motion, so the prompt is the only speed cue, and a model that leans on it keeps
     # whatever speed it has (behaviour cloning's inertia problem): blurring it pushes the speed targets onto the scene.
     prompt_speed_noise: float = 0.0
+    # Plus this fraction of the speed itself (std = prompt_speed_noise + prompt_speed_noise_rel x speed): relative noise
+    # blurs the fast scenarios' speeds (merge, highway: 20-30 m/s), where the shortcut hurt, and keeps the slow
+    # bends' (racetrack: 6-12 m/s), which need it (docs/drive_model.md).
+    prompt_speed_noise_rel: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -93,17 +97,20 @@ def split(data: Dataset, val_seeds_from: int) -> tuple[Dataset, Dataset]:
 class SampleMaker:
     """Dataset rows → tokenised `Sample`s, exactly as the policy would build the prompt for that frame."""
 
-    def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, seed: int = 0):
+    def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
+                 seed: int = 0):
         self.model, self.cfg = model, model.cfg
         self.prompts = PromptBuilder(model.tokenizer)
         self._text_cache: dict[str, torch.Tensor] = {}
-        self.speed_noise = speed_noise  # `TrainConfig.prompt_speed_noise`; 0 builds the policy's exact prompts
+        # `TrainConfig.prompt_speed_noise` and `_rel`; both 0 build the policy's exact prompts
+        self.speed_noise, self.speed_noise_rel = speed_noise, speed_noise_rel
         self._rng = np.random.default_rng([seed, 1])  # its own stream: the batch order's stays unchanged
 
     def prompt_speed(self, speed: float) -> float:
-        if not self.speed_noise:
+        if not (self.speed_noise or self.speed_noise_rel):
             return speed
-        return max(0.0, speed + float(self._rng.normal(0.0, self.speed_noise)))
+        std = self.speed_noise + self.speed_noise_rel * speed
+        return max(0.0, speed + float(self._rng.normal(0.0, std)))
 
     def text_ids(self, text: str) -> torch.Tensor:
         ids = self._text_cache.get(text)
@@ -228,8 +235,9 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
         raise ValueError(f"init: its config ({init.cfg.name}) differs from the preset being trained ({cfg.name})")
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
-    make = SampleMaker(model, speed_noise=c.prompt_speed_noise, seed=c.seed)
-    exact = SampleMaker(model) if c.prompt_speed_noise else make  # validation sees the prompts the policy builds
+    make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed)
+    # validation sees the prompts the policy builds
+    exact = SampleMaker(model) if c.prompt_speed_noise or c.prompt_speed_noise_rel else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},

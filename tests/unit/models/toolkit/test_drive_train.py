@@ -103,6 +103,9 @@ def test_prompt_speed_noise_blurs_only_the_training_prompts_reproducibly():
     assert min(noisy.prompt_speed(0.5) for _ in range(200)) == 0.0  # clipped: no negative speed is ever written
     assert any(not torch.equal(noisy(data, i).prompt_ids, exact(data, i).prompt_ids) for i in range(4))
     assert all(torch.equal(exact(data, i).prompt_ids, SampleMaker(model)(data, i).prompt_ids) for i in range(4))
+    relative = SampleMaker(model, speed_noise_rel=0.2, seed=7)  # std 0.2 x speed: fast speeds blurred more
+    slow, fast = ([relative.prompt_speed(v) - v for _ in range(400)] for v in (5.0, 25.0))
+    assert 0.7 < np.std(slow) < 1.3 and 4.0 < np.std(fast) < 6.0
 
 
 def test_a_few_steps_make_every_loss_fall():
@@ -344,9 +347,9 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
     assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
     recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5",
                                                 "--ema", "0.99", "--lr", "5e-4", "--warmup", "200",
-                                                "--prompt-speed-noise", "4"]))
+                                                "--prompt-speed-noise", "4", "--prompt-speed-noise-rel", "0.15"]))
     train = recipe.train
     assert (train.seed, train.steps, train.bucket_power, train.ema_decay, train.lr, train.warmup_steps,
-            train.prompt_speed_noise) == (3, 50, 0.5, 0.99, 5e-4, 200, 4.0)
+            train.prompt_speed_noise, train.prompt_speed_noise_rel) == (3, 50, 0.5, 0.99, 5e-4, 200, 4.0, 0.15)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
