@@ -94,16 +94,19 @@ def packed_forward(model, samples: list[Sample]) -> tuple[list[torch.Tensor], to
     return rows, out.last_hidden_state, sizes
 
 
-def losses(model, samples: list[Sample], text_weight: float = 1.0) -> Losses:
-    """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens."""
+def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0) -> Losses:
+    """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens. `path_weight`
+    scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs)."""
     _, hidden, sizes = packed_forward(model, samples)
     n_q = model.cfg.num_queries
-    l1_direct, l1_lang, logits_all, targets_all = [], [], [], []
+    l1_direct, l1_lang, l1_routes, logits_all, targets_all = [], [], [], [], []
     for i, (s, (t, n_text)) in enumerate(zip(samples, sizes)):
         h = hidden[i]
         for queries, bucket in ((h[t:t + n_q], l1_direct), (h[t + n_q + n_text:t + 2 * n_q + n_text], l1_lang)):
             route, speed_wps = model.action_from_queries(queries)
-            bucket.append(F.l1_loss(route, s.route) + F.l1_loss(speed_wps, s.speed_wps))
+            l1_route = F.l1_loss(route, s.route)
+            bucket.append(l1_route + F.l1_loss(speed_wps, s.speed_wps))
+            l1_routes.append(l1_route)
         # predictors of the commentary: the last prompt position, then each commentary token but the last
         predictors = torch.cat([h[t - 1:t], h[t + n_q:t + n_q + n_text - 1]])  # (L, d)
         logits_all.append(model.logits(predictors))
@@ -112,4 +115,7 @@ def losses(model, samples: list[Sample], text_weight: float = 1.0) -> Losses:
     ce = F.cross_entropy(logits.float(), targets)
     direct, language = torch.stack(l1_direct).mean(), torch.stack(l1_lang).mean()
     accuracy = float((logits.argmax(-1) == targets).float().mean())
-    return Losses(direct + language + text_weight * ce, direct.item(), language.item(), ce.item(), accuracy)
+    total = direct + language + text_weight * ce
+    if path_weight != 1.0:  # kept out otherwise, so the default total is the same floats as before the option
+        total = total + (path_weight - 1.0) * 2 * torch.stack(l1_routes).mean()  # both modes' route L1s
+    return Losses(total, direct.item(), language.item(), ce.item(), accuracy)

@@ -71,6 +71,7 @@ NOISE_HELP = ("std (m/s) of Gaussian noise on the speed in the training prompts,
               "scene rather than on the current speed (drive_train.TrainConfig.prompt_speed_noise)")
 NOISE_REL_HELP = ("plus this fraction of the speed as further noise std, e.g. 0.15: blurs fast speeds more than slow "
                   "ones (drive_train.TrainConfig.prompt_speed_noise_rel)")
+PATH_HELP = "weight of the path's L1 against the speed waypoints' (drive_train.TrainConfig.path_weight)"
 BUCKET_HELP = ("draw rare situations more often (drive_train.TrainConfig.bucket_power: 0 uniform within a "
                "scenario, 1 every bucket equally often)")
 
@@ -111,6 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=NOISE_HELP + " [0]")
     t.add_argument("--prompt-speed-noise-rel", dest="prompt_speed_noise_rel", type=float, default=0.0,
                    metavar="FRAC", help=NOISE_REL_HELP + " [0]")
+    t.add_argument("--path-weight", dest="path_weight", type=float, default=1.0, metavar="W", help=PATH_HELP + " [1]")
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -139,6 +141,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="override the recipe's " + NOISE_HELP)
     r.add_argument("--prompt-speed-noise-rel", dest="prompt_speed_noise_rel", type=float, metavar="FRAC",
                    help="override the recipe's " + NOISE_REL_HELP)
+    r.add_argument("--path-weight", dest="path_weight", type=float, metavar="W",
+                   help="override the recipe's " + PATH_HELP)
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
     _view_option(r)
@@ -173,7 +177,8 @@ def _train(args: argparse.Namespace) -> int:
 
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
                     warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema,
-                    prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel)
+                    prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel,
+                    path_weight=args.path_weight)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
@@ -196,7 +201,8 @@ def _recipe(args: argparse.Namespace):
     recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
     overrides = {"steps": args.steps, "seed": args.train_seed, "bucket_power": args.bucket_power,
                  "ema_decay": args.ema, "lr": args.lr, "warmup_steps": args.warmup,
-                 "prompt_speed_noise": args.prompt_speed_noise, "prompt_speed_noise_rel": args.prompt_speed_noise_rel}
+                 "prompt_speed_noise": args.prompt_speed_noise, "prompt_speed_noise_rel": args.prompt_speed_noise_rel,
+                 "path_weight": args.path_weight}
     train = dataclasses.replace(train, **{k: v for k, v in overrides.items() if v is not None})
     if args.scenarios:
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))

@@ -39,6 +39,9 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     text_weight: float = 1.0  # commentary cross-entropy weight (the L1 terms weigh 1 each)
+    # the route's (path's) L1 weight in both modes; the speed waypoints' stays 1. Lane keeping in the racetrack's
+    # S-bend follows the held-out path fit there (docs/drive_model.md), which the speed error outweighs otherwise.
+    path_weight: float = 1.0
     val_seeds_from: int = 50  # shards with seed >= this are held out (validation, gate calibration, text eval)
     log_every: int = 25
     balance_scenarios: bool = True  # each scenario ~equally often in the batches (highway routes are 4x shorter)
@@ -257,7 +260,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
                 group["lr"] = lr
             batch = order[step * c.batch_size:(step + 1) * c.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight)
+                loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight,
+                              path_weight=c.path_weight)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)

@@ -17,7 +17,7 @@ from bluevla.models.default_gate import _NoGate
 from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.prompt import PromptBuilder
-from bluevla.models.toolkit.drive_batch import layout, packed_forward
+from bluevla.models.toolkit.drive_batch import layout, losses, packed_forward
 from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
 from bluevla.models.toolkit.drive_eval import _by_scenario, template, token_accuracy
 from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Recipe, _collected, reproduce
@@ -106,6 +106,24 @@ def test_prompt_speed_noise_blurs_only_the_training_prompts_reproducibly():
     relative = SampleMaker(model, speed_noise_rel=0.2, seed=7)  # std 0.2 x speed: fast speeds blurred more
     slow, fast = ([relative.prompt_speed(v) - v for _ in range(400)] for v in (5.0, 25.0))
     assert 0.7 < np.std(slow) < 1.3 and 4.0 < np.std(fast) < 6.0
+
+
+def test_path_weight_scales_the_route_l1_in_the_total_only():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(4)
+    samples = [SampleMaker(model)(data, i) for i in range(4)]
+    with torch.no_grad():
+        plain, heavy = losses(model, samples), losses(model, samples, path_weight=3.0)
+        hidden = packed_forward(model, samples)[1]
+    assert (plain.direct_l1, plain.language_l1, plain.text_ce) == (heavy.direct_l1, heavy.language_l1, heavy.text_ce)
+    assert float(plain.total) == pytest.approx(plain.direct_l1 + plain.language_l1 + plain.text_ce, rel=1e-6)
+    n_q, routes = model.cfg.num_queries, []
+    for h, s in zip(hidden, samples):  # both modes' route L1, recomputed from the packed rows
+        t, n_text = len(s.prompt_ids), len(s.text_ids)
+        for q in (h[t:t + n_q], h[t + n_q + n_text:t + 2 * n_q + n_text]):
+            routes.append(float(torch.nn.functional.l1_loss(model.action_from_queries(q)[0], s.route)))
+    assert float(heavy.total - plain.total) == pytest.approx(2.0 * 2 * np.mean(routes), rel=1e-4)
 
 
 def test_a_few_steps_make_every_loss_fall():
@@ -347,9 +365,11 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
     assert _recipe(build_parser().parse_args(base)) == SHIPPED_RECIPE
     recipe = _recipe(build_parser().parse_args([*base, "--train-seed", "3", "--steps", "50", "--bucket-power", "0.5",
                                                 "--ema", "0.99", "--lr", "5e-4", "--warmup", "200",
-                                                "--prompt-speed-noise", "4", "--prompt-speed-noise-rel", "0.15"]))
+                                                "--prompt-speed-noise", "4", "--prompt-speed-noise-rel", "0.15",
+                                                "--path-weight", "2"]))
     train = recipe.train
     assert (train.seed, train.steps, train.bucket_power, train.ema_decay, train.lr, train.warmup_steps,
-            train.prompt_speed_noise, train.prompt_speed_noise_rel) == (3, 50, 0.5, 0.99, 5e-4, 200, 4.0, 0.15)
+            train.prompt_speed_noise, train.prompt_speed_noise_rel, train.path_weight) == (
+        3, 50, 0.5, 0.99, 5e-4, 200, 4.0, 0.15, 2.0)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
