@@ -57,9 +57,9 @@ class TrainConfig:
     # exact). One frame cannot show motion, so the prompt is the only speed cue, and a model that leans on it keeps
     # whatever speed it has (behaviour cloning's inertia problem): blurring it pushes the speed targets onto the scene.
     prompt_speed_noise: float = 0.0
-    # Plus this fraction of the speed itself (std = prompt_speed_noise + prompt_speed_noise_rel x speed): relative noise
-    # blurs the fast scenarios' speeds (merge, highway: 20-30 m/s), where the shortcut hurt, and keeps the slow
-    # bends' (racetrack: 6-12 m/s), which need it (docs/drive_model.md).
+    # Plus this fraction of the speed itself (std = prompt_speed_noise + prompt_speed_noise_rel x speed): blurs the
+    # fast scenarios' speeds (merge, highway: 20-30 m/s) more than the racetrack's (6-12 m/s). Measured on seed 0 at
+    # 0.15: merge solved as with 4 m/s, the racetrack lost all the same (docs/drive_model.md).
     prompt_speed_noise_rel: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
@@ -109,8 +109,13 @@ class SampleMaker:
         self.speed_noise, self.speed_noise_rel = speed_noise, speed_noise_rel
         self._rng = np.random.default_rng([seed, 1])  # its own stream: the batch order's stays unchanged
 
+    @property
+    def noisy(self) -> bool:
+        """Whether the prompts' speeds are blurred (False: the policy's exact prompts)."""
+        return bool(self.speed_noise or self.speed_noise_rel)
+
     def prompt_speed(self, speed: float) -> float:
-        if not (self.speed_noise or self.speed_noise_rel):
+        if not self.noisy:
             return speed
         std = self.speed_noise + self.speed_noise_rel * speed
         return max(0.0, speed + float(self._rng.normal(0.0, std)))
@@ -240,7 +245,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     model.train().requires_grad_(True)
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed)
     # validation sees the prompts the policy builds
-    exact = SampleMaker(model) if c.prompt_speed_noise or c.prompt_speed_noise_rel else make
+    exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
