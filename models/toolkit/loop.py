@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from bluevla.clients.protocol import DEFAULT_THRESHOLD
+from bluevla.models.gate_baselines import KINEMATIC_KINDS
 from bluevla.models.toolkit.loop_runs import Episode, ServeProcess, drive, is_complete, read_stats, serve_args
 
 MIN_SEED = 1000  # the drive backbone's training data (train-backbone collect) uses seeds below
@@ -50,6 +51,7 @@ class LoopConfig:
     threshold: float = DEFAULT_THRESHOLD  # θ of the learned gate
     tau: float = 0.10  # route label margin
     sweep_ratios: tuple[float, ...] = (0.1, 0.25, 0.5)  # activation ratios the kinematic thresholds aim at
+    sweep_kinds: tuple[str, ...] = KINEMATIC_KINDS  # the kinematic gates swept (one server per threshold each)
     epochs: int = 100  # gate training
     device: str | None = None  # the servers' --device
     timeout_s: float = 120.0  # per reply
@@ -76,6 +78,9 @@ class LoopConfig:
             raise ValueError(f"--threshold: must be in [0, 1], got {self.threshold}")
         if not self.sweep_ratios or not all(0.0 < r <= 1.0 for r in self.sweep_ratios):
             raise ValueError(f"--sweep-ratios: ratios in (0, 1], got {self.sweep_ratios}")
+        unknown = [k for k in self.sweep_kinds if k not in KINEMATIC_KINDS]
+        if unknown:
+            raise ValueError(f"--sweep-kinds: unknown kind {unknown[0]!r}; choose from {', '.join(KINEMATIC_KINDS)}")
         if not all(0.0 < r <= 1.0 for r in self.learned_ratios):
             raise ValueError(f"--learned-ratios: ratios in (0, 1], got {self.learned_ratios}")
 
@@ -402,7 +407,11 @@ def evaluate(cfg: LoopConfig, progress: Progress, training: dict[str, Any], swee
             rows_by_kind["mlp"].append(row(gate, "mlp", runs, threshold=threshold,
                                            note="θ calibrated to a ratio (a serving convenience, not the method)"))
             rows_by_kind["random"].append(random_row(_ratio(runs), "that learned row's closed-loop ratio", gate))
-    for kind, entries in sweep.items():
+    for kind in KINEMATIC_KINDS:
+        if kind not in sweep:
+            rows_by_kind[kind] = [row(kind, kind, [], note="not swept (--sweep-kinds)")]
+            continue
+        entries = sweep[kind]
         rows_by_kind[kind] = []
         for entry in entries:
             t = entry["threshold"]
@@ -475,7 +484,8 @@ def run_loop(cfg: LoopConfig, *, progress: bool = True) -> dict[str, Any]:
         if sens is not None:
             bar.say(f"labels: sensitivity of the learned gate over {len(sens['rows']) - 1} label variants → "
                     "labels/sensitivity.md")
-        sweep = sweep_thresholds(read_features(out / "labels" / "features").columns, cfg.sweep_ratios)
+        sweep = sweep_thresholds(read_features(out / "labels" / "features").columns, cfg.sweep_ratios,
+                                 cfg.sweep_kinds)
         rows = evaluate(cfg, bar, training, sweep, servers)
     report = {
         "format": "bluevla.loop_report/1",

@@ -36,10 +36,12 @@ from bluevla.models.toolkit.loop_runs import EpisodeStats
 COMPLEXITY_RADIUS_M = 50.0  # metres around the ego at the route's start
 
 
-def sweep_thresholds(columns: dict[str, np.ndarray], ratios: tuple[float, ...]) -> dict[str, list[dict[str, float]]]:
-    """kind → [{"threshold", "target_ratio", "ratio"}] on the recorded frames' features (module docstring)."""
+def sweep_thresholds(columns: dict[str, np.ndarray], ratios: tuple[float, ...],
+                     kinds: tuple[str, ...] = KINEMATIC_KINDS) -> dict[str, list[dict[str, float]]]:
+    """kind → [{"threshold", "target_ratio", "ratio"}] on the recorded frames' features (module docstring), for
+    the kinds asked for (`--sweep-kinds`)."""
     sweep: dict[str, list[dict[str, float]]] = {}
-    for kind in KINEMATIC_KINDS:
+    for kind in kinds:
         values = kinematic_feature(kind, speed=columns["speed"], acceleration=acceleration_magnitude(columns),
                                    steer=columns["steer"])
         values = values[np.isfinite(values)]

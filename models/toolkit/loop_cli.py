@@ -46,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep-ratios", dest="sweep_ratios", type=_floats, default=(0.1, 0.25, 0.5),
                    help="activation ratios on the collection's frames that set the speed / acceleration / steering "
                         "thresholds [0.1,0.25,0.5]")
+    p.add_argument("--sweep-kinds", dest="sweep_kinds", type=_names, default=("speed", "acceleration", "steering"),
+                   help="the kinematic gates swept, each on a server per threshold; the others' rows say 'not "
+                        "swept' [speed,acceleration,steering]")
     p.add_argument("--epochs", type=int, default=100, help="gate training epochs [100]")
     p.add_argument("--learned-ratios", dest="learned_ratios", type=_floats, default=(),
                    help="also evaluate the learned gate at the θ giving these language ratios on the collection's "
@@ -68,7 +71,8 @@ def loop(args: argparse.Namespace) -> int:
     cfg = LoopConfig(out=args.out, backbone=args.backbone, scenarios=args.scenarios, routes=args.routes,
                      seeds=args.seeds, eval_seeds=args.eval_seeds, first_seed=args.first_seed,
                      max_steps=args.max_steps, threshold=args.threshold, tau=args.tau,
-                     sweep_ratios=args.sweep_ratios, epochs=args.epochs, device=args.device, timeout_s=args.timeout_s,
+                     sweep_ratios=args.sweep_ratios, sweep_kinds=args.sweep_kinds, epochs=args.epochs,
+                     device=args.device, timeout_s=args.timeout_s,
                      clients=args.clients, learned_ratios=args.learned_ratios)
     try:
         report = run_loop(cfg, progress=args.progress)

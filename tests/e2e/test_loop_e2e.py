@@ -21,9 +21,10 @@ from serve_support import BLUEVLA
 pytest.importorskip("highway_env")
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]  # about a minute on an idle 2-core machine
 
-# --clients 2: the four collection episodes go two at a time, each a bluevla sim process of its own
+# --sweep-kinds speed: one kinematic server (each costs a server start); --clients 2: the four collection
+# episodes go two at a time, each a bluevla sim process of its own
 ARGS = ["--routes", "2", "--seeds", "1", "--eval-seeds", "1", "--max-steps", "3", "--sweep-ratios", "0.25",
-        "--clients", "2", "--epochs", "5", "--no-progress"]
+        "--sweep-kinds", "speed", "--clients", "2", "--epochs", "5", "--no-progress"]
 KINDS = ["language", "direct", "random", "speed", "acceleration", "steering", "complexity", "oracle", "mlp"]
 
 
@@ -52,6 +53,9 @@ def test_one_class_labels_are_reported_and_every_other_row_is_measured(first):
     by_kind = {r["kind"]: r for r in report["rows"]}
     assert by_kind["language"]["language_ratio"] == 1.0 and by_kind["direct"]["language_ratio"] == 0.0
     for r in report["rows"][:-1]:
+        if r["kind"] in ("acceleration", "steering"):  # not in --sweep-kinds: a row that says so, no server
+            assert r["status"] == "not run" and r["note"] == "not swept (--sweep-kinds)", r
+            continue
         assert r["status"] == "ok" and r["episodes"] == 2 and r["frames"] == 6, r
         assert 0 < r["model_ms_per_frame"] < r["loop_ms_per_tick"], r  # the step holds the request and the physics
     assert by_kind["random"]["threshold"] == 0.214  # no learned gate: BLUE's ratio

@@ -154,6 +154,7 @@ def test_sweep_thresholds_hit_their_ratios_and_are_not_repeated():
     assert [e["ratio"] for e in sweep["speed"]] == [0.2, 0.5]
     assert [e["ratio"] for e in sweep["steering"]] == [0.2, 0.5]  # |steer|
     assert len(sweep["acceleration"]) == 1  # all equal: one threshold serves every ratio it can
+    assert list(sweep_thresholds(columns, (0.2,), ("steering",))) == ["steering"]  # --sweep-kinds
 
 
 def test_report_lists_every_row_and_escapes_bars(tmp_path):
@@ -191,6 +192,8 @@ def test_config_keeps_seeds_held_out_and_resume_refuses_other_settings(tmp_path)
     assert cfg.collection_seeds == [1000, 1001] and cfg.evaluation_seeds == [1002, 1003, 1004]
     with pytest.raises(ValueError, match="--first-seed: must be >= 1000"):
         LoopConfig(out=tmp_path, first_seed=999)
+    with pytest.raises(ValueError, match="--sweep-kinds: unknown kind 'jerk'"):
+        LoopConfig(out=tmp_path, sweep_kinds=("speed", "jerk"))
     with pytest.raises(ValueError, match="--scenarios: unknown scenario 'moon'"):
         LoopConfig(out=tmp_path, scenarios=("moon",))
     check_resume(cfg)
