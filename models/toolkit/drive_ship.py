@@ -34,8 +34,10 @@ class Recipe:
     scenarios: tuple[str, ...] = ("highway", "merge", "racetrack", "exit")
     train_seeds: tuple[int, ...] = tuple(range(60))
     val_seeds: tuple[int, ...] = (90, 91, 92, 93)
+    # noise on the prompt's speed (merge) and the path's L1 weighted 3x (the racetrack's lanes), 3000 steps
     train: TrainConfig = field(default_factory=lambda: TrainConfig(
-        steps=2000, batch_size=16, lr=1e-3, warmup_steps=100, seed=0, log_every=25))
+        steps=3000, batch_size=16, lr=1e-3, warmup_steps=100, seed=0, log_every=25, prompt_speed_noise=4.0,
+        path_weight=3.0))
     # the labelling expert: the shipped weights' data were labelled before the merging-leader and "alongside"
     # rules (ExpertConfig); `reproduce --expert latest` collects with them (measured: docs/drive_model.md)
     expert: ExpertConfig = field(default_factory=lambda: SHIPPED_LABELS)
