@@ -38,7 +38,7 @@ test-fast: $(STAMP)
 # schemathesis over the OpenAPI document against a real server on loopback: no 5xx, nothing undocumented
 FUZZ_EXAMPLES ?= 100
 fuzz: $(STAMP)
-	BLUEVLA_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(BIN)/python -m pytest -q -s tests/service/test_fuzz.py
+	BLUEVLA_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) BLUEVLA_FUZZ_RANDOM=1 $(BIN)/python -m pytest -q -s tests/service/test_fuzz.py
 
 bench: $(STAMP)
 	$(BIN)/bluevla bench-model --backbone tiny --frames 3 --json runs/bench_model_tiny.json

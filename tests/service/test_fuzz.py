@@ -3,7 +3,10 @@ request bodies generated from the documented schemas, in JSON and in msgpack, an
 derives from them. Every answer must be documented (status, content type, body schema) and none may be a 5xx.
 
 Needs schemathesis (the `test` extra); skipped, saying so, without it. `make fuzz` runs this file alone;
-BLUEVLA_FUZZ_EXAMPLES sets the examples per operation of the fuzzing phase (default 25)."""
+BLUEVLA_FUZZ_EXAMPLES sets the examples per operation of the fuzzing phase (default 25). The cases are the same
+on every run (Hypothesis derandomized), so `make test` is reproducible; BLUEVLA_FUZZ_RANDOM=1 (`make fuzz`) draws
+new ones each run. A random draw once hit schemathesis 4.32's own "Unsupported type: 'Binary'" while mutating a
+msgpack body into a negative case, a failure of the generator, not of the server."""
 
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ from bluevla.service.settings import Settings  # noqa: E402
 from serve_support import TARGET_POINTS, Prewarmed, camera_frame, free_port, live_server  # noqa: E402
 
 EXAMPLES = int(os.environ.get("BLUEVLA_FUZZ_EXAMPLES", "25"))
+RANDOM = os.environ.get("BLUEVLA_FUZZ_RANDOM") == "1"
 SEEN: collections.Counter = collections.Counter()  # (operation, media type, status[, 5xx kind]) → cases
 
 
@@ -125,7 +129,8 @@ schema = schemathesis.openapi.from_dict(create_app().openapi())
 
 
 @schema.parametrize()
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None,
+          derandomize=not RANDOM)
 def test_every_answer_is_documented_and_none_is_a_5xx(case, server):
     response = case.call_and_validate(base_url=server, checks=CHECKS, timeout=60)
     kind = _error_kind(response) if response.status_code >= 500 else None
