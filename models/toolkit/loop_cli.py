@@ -9,6 +9,7 @@ import argparse
 from pathlib import Path
 
 from bluevla.clients.protocol import DEFAULT_THRESHOLD
+from bluevla.models.gate_baselines import KINEMATIC_KINDS
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -46,9 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep-ratios", dest="sweep_ratios", type=_floats, default=(0.1, 0.25, 0.5),
                    help="activation ratios on the collection's frames that set the speed / acceleration / steering "
                         "thresholds [0.1,0.25,0.5]")
-    p.add_argument("--sweep-kinds", dest="sweep_kinds", type=_names, default=("speed", "acceleration", "steering"),
+    p.add_argument("--sweep-kinds", dest="sweep_kinds", type=_names, default=KINEMATIC_KINDS,
                    help="the kinematic gates swept, each on a server per threshold; the others' rows say 'not "
-                        "swept' [speed,acceleration,steering]")
+                        f"swept' [{','.join(KINEMATIC_KINDS)}]")
     p.add_argument("--epochs", type=int, default=100, help="gate training epochs [100]")
     p.add_argument("--learned-ratios", dest="learned_ratios", type=_floats, default=(),
                    help="also evaluate the learned gate at the θ giving these language ratios on the collection's "
