@@ -8,7 +8,9 @@ was trained on):
 - `world_trails`: the world view with highway-env's motion history drawn (`show_trajectories`): each vehicle, the ego
   included, leaves six translucent copies of itself, one every 1/3 s over the last 2 s, so one frame shows how fast
   and where each car is going (their spacing is its speed / 3). A single top-down frame otherwise hides the other
-  cars' speeds, which the expert's following, merging and lane-change decisions use.
+  cars' speeds, which the expert's following, merging and lane-change decisions use. highway-env's history starts
+  empty at the reset (and for a car spawned later); `fill_history` gives such a car the past it would have had at
+  its current speed and heading, so the first frames of a route show every car's speed too.
 - `ego_forward`: the view turns with the car: heading to the right, the ego at EGO_COLUMN of the width, one scale
   for every scenario (FORWARD_M metres ahead of the ego fit in the frame, the distance the expert's commentary
   looks ahead). highway-env cannot rotate its view, so a square canvas centred on the ego, large enough to hold the
@@ -68,11 +70,36 @@ class Camera:
         return {"screen_height": side, "screen_width": side, "scaling": self.scale,
                 "centering_position": [0.5, 0.5]}
 
+    def before_render(self, env: Any) -> None:
+        """Called on the unwrapped env before each render: fills the trails' missing history (world_trails)."""
+        if self.view == "world_trails":
+            fill_history(env.road, env.config["simulation_frequency"])
+
     def frame(self, render: np.ndarray, heading: float) -> np.ndarray:
         """highway-env's render (h, w, 3) → the camera frame (H, W, 3) uint8."""
         if self.world_aligned:
             return fit_frame(render, self.hw)
         return forward_crop(render, heading, self.hw, EGO_COLUMN)
+
+
+def fill_history(road: Any, simulation_hz: float) -> None:
+    """Extend each vehicle's recorded history (newest first, one state per physics tick, at most
+    `history.maxlen`) back in time with copies moving at its oldest state's speed along its heading. highway-env
+    records a state per tick from the reset on, so without this the trails are missing for the first 2 s of a
+    route and for every car that appears later. The copies only feed the drawing: the physics never reads history."""
+    dt = 1.0 / float(simulation_hz)
+    for vehicle in road.vehicles:
+        history = getattr(vehicle, "history", None)
+        if history is None or history.maxlen is None or len(history) >= history.maxlen:
+            continue
+        base = history[-1] if history else vehicle
+        step = np.array([math.cos(base.heading), math.sin(base.heading)]) * float(base.speed) * dt
+        ticks_back = 1 if history else 0  # an empty history starts with the current state itself
+        while len(history) < history.maxlen:
+            past = type(vehicle).create_from(base)
+            past.position = np.asarray(base.position, dtype=float) - step * ticks_back
+            history.append(past)
+            ticks_back += 1
 
 
 def forward_crop(canvas: np.ndarray, heading: float, hw: tuple[int, int], ego_column: float) -> np.ndarray:

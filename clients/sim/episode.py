@@ -159,6 +159,8 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         step_started = time.perf_counter()
         ego = u.vehicle
         xy, heading, speed = ego.position.copy(), float(ego.heading), max(float(ego.speed), 0.0)
+        if render or video:
+            camera.before_render(u)
         image = camera.frame(env.render(), heading) if (render or video) else None
         tps = target_points(route, monitor.progress.station, xy, heading)
         obs = {"image": image if render else None, "speed": speed, "target_points": tps, "mode": mode,

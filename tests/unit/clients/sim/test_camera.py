@@ -135,3 +135,40 @@ def test_world_trails_draws_where_each_car_was_and_the_world_view_does_not():
     assert np.mean(cols < ego_col - u.vehicle.LENGTH / 2 * scaling) > 0.6  # mostly behind its tail
     reach = 25 / 15 * speed + u.vehicle.LENGTH / 2 + 1.0  # the oldest copy's tail (highway-env draws 1 m tyres)
     assert ego_col - cols.min() == pytest.approx(reach * scaling, abs=4)
+
+
+def test_world_trails_fills_the_history_a_car_has_not_yet_recorded():
+    """Right after the reset highway-env has recorded no state, so its trails would be missing for the first 2 s:
+    `Camera.before_render` draws the ego's past at its current speed (reaching back as far as 25 ticks at that
+    speed), where without it the two views are the same frame."""
+    pytest.importorskip("highway_env")
+    from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env
+
+    scenario = SCENARIOS["highway"]
+    frames = {}
+    for fill in (False, True):
+        env = make_env(scenario, env_config(scenario, 0, HW, duration_s=1e6, camera_view="world_trails"))
+        try:
+            env.reset(seed=0)
+            u = env.unwrapped
+            u.road.vehicles[:] = [u.vehicle]
+            u.vehicle.heading, u.vehicle.speed = 0.0, 6.0
+            u.vehicle.history.clear()
+            camera = Camera(HW, "world_trails")
+            if fill:
+                camera.before_render(u)
+                assert len(u.vehicle.history) == u.vehicle.history.maxlen
+                oldest = u.vehicle.history[-1].position
+                assert oldest[0] == pytest.approx(u.vehicle.position[0] - 29 / 15 * 6.0)
+                assert oldest[1] == pytest.approx(u.vehicle.position[1])
+            frames[fill] = camera.frame(env.render(), u.vehicle.heading).astype(int)
+        finally:
+            env.close()
+    changed = np.abs(frames[True] - frames[False]).sum(axis=2) > 30
+    rows, cols = np.nonzero(changed)
+    assert len(rows) > 100, "no history was drawn after the fill"
+    ego_col = scenario.config.get("centering_position", [0.3, 0.5])[0] * HW[1]
+    scaling = scenario.config.get("scaling", 5.5)
+    assert cols.max() < ego_col + u.vehicle.LENGTH / 2 * scaling
+    reach = 25 / 15 * 6.0 + u.vehicle.LENGTH / 2 + 1.0
+    assert ego_col - cols.min() == pytest.approx(reach * scaling, abs=4)
