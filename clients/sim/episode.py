@@ -159,9 +159,10 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         step_started = time.perf_counter()
         ego = u.vehicle
         xy, heading, speed = ego.position.copy(), float(ego.heading), max(float(ego.speed), 0.0)
+        image = None
         if render or video:
             camera.before_render(u)
-        image = camera.frame(env.render(), heading) if (render or video) else None
+            image = camera.frame(env.render(), heading)
         tps = target_points(route, monitor.progress.station, xy, heading)
         obs = {"image": image if render else None, "speed": speed, "target_points": tps, "mode": mode,
                "route_id": route_id, "frame": frame, "seed": seed, "record": True if record else None,

@@ -126,14 +126,24 @@ def test_world_trails_draws_where_each_car_was_and_the_world_view_does_not():
             speed = float(u.vehicle.speed)
         finally:
             env.close()
-    changed = np.abs(frames["world_trails"] - frames["world"]).sum(axis=2) > 30
+    assert_trail_behind_ego(frames["world_trails"], frames["world"], scenario, u.vehicle.LENGTH, speed,
+                            behind_share=0.6)
+
+
+def assert_trail_behind_ego(with_trail: np.ndarray, without: np.ndarray, scenario, length: float, speed: float,
+                            behind_share: float | None = None) -> None:
+    """The pixels where two highway frames of a lone ego driving along +x differ are its trail: nothing ahead of
+    its front, (a `behind_share` of them behind its tail,) and reaching back to the oldest copy drawn, 25 ticks at
+    `speed`."""
+    changed = np.abs(with_trail - without).sum(axis=2) > 30
     rows, cols = np.nonzero(changed)
-    assert len(rows) > 100, "the trail view drew no history"
+    assert len(rows) > 100, "no history was drawn"
     ego_col = scenario.config.get("centering_position", [0.3, 0.5])[0] * HW[1]
     scaling = scenario.config.get("scaling", 5.5)
-    assert cols.max() < ego_col + u.vehicle.LENGTH / 2 * scaling  # nothing ahead of the ego's front
-    assert np.mean(cols < ego_col - u.vehicle.LENGTH / 2 * scaling) > 0.6  # mostly behind its tail
-    reach = 25 / 15 * speed + u.vehicle.LENGTH / 2 + 1.0  # the oldest copy's tail (highway-env draws 1 m tyres)
+    assert cols.max() < ego_col + length / 2 * scaling  # nothing ahead of the ego's front
+    if behind_share is not None:
+        assert np.mean(cols < ego_col - length / 2 * scaling) > behind_share  # mostly behind its tail
+    reach = 25 / 15 * speed + length / 2 + 1.0  # the oldest copy's tail (highway-env draws 1 m tyres)
     assert ego_col - cols.min() == pytest.approx(reach * scaling, abs=4)
 
 
@@ -164,11 +174,4 @@ def test_world_trails_fills_the_history_a_car_has_not_yet_recorded():
             frames[fill] = camera.frame(env.render(), u.vehicle.heading).astype(int)
         finally:
             env.close()
-    changed = np.abs(frames[True] - frames[False]).sum(axis=2) > 30
-    rows, cols = np.nonzero(changed)
-    assert len(rows) > 100, "no history was drawn after the fill"
-    ego_col = scenario.config.get("centering_position", [0.3, 0.5])[0] * HW[1]
-    scaling = scenario.config.get("scaling", 5.5)
-    assert cols.max() < ego_col + u.vehicle.LENGTH / 2 * scaling
-    reach = 25 / 15 * 6.0 + u.vehicle.LENGTH / 2 + 1.0
-    assert ego_col - cols.min() == pytest.approx(reach * scaling, abs=4)
+    assert_trail_behind_ego(frames[True], frames[False], scenario, u.vehicle.LENGTH, 6.0)
