@@ -123,7 +123,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.set_defaults(func=_train)
 
     r = sub.add_parser("reproduce", help="the shipped drive weights from scratch: collect the recipe's routes, train "
-                                         "from its seed, ship (here: 17-28 min collection, 45-63 min training)")
+                                         "from its seed, fine-tune on the racetrack's close starts too, ship (here: "
+                                         "20-28 min collection, 33 + ~12 min training with native bf16, 61 + 20 "
+                                         "min without)")
     r.add_argument("--work", type=Path, required=True, metavar="DIR",
                    help="shards (DIR/data, DIR/val; kept when already collected), loss log and summary")
     r.add_argument("--out", type=Path, required=True, metavar="DIR", help="backbone directory to write")
@@ -145,6 +147,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="override the recipe's " + PATH_HELP)
     r.add_argument("--bucket-power", dest="bucket_power", type=float,
                    help=BUCKET_HELP)
+    r.add_argument("--finetune-steps", dest="finetune_steps", type=int,
+                   help="override the fine-tune's steps (the second training, on the racetrack's close starts too)")
+    r.add_argument("--no-finetune", dest="finetune", action="store_false",
+                   help="the first training only (the recipe before the fine-tune, 2026-12-22)")
     _view_option(r)
     _expert_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
@@ -193,7 +199,7 @@ def _print_summary(summary: dict) -> int:
 
 def _recipe(args: argparse.Namespace):
     """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets, EMA,
-    learning rate, warm-up, prompt-speed noise, the labelling expert)."""
+    learning rate, warm-up, prompt-speed noise, the labelling expert; the fine-tune's steps, or none)."""
     import dataclasses
 
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
@@ -208,7 +214,10 @@ def _recipe(args: argparse.Namespace):
         recipe = dataclasses.replace(recipe, scenarios=tuple(args.scenarios.split(",")))
     if args.seeds:
         recipe = dataclasses.replace(recipe, train_seeds=tuple(args.seeds))
-    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert))
+    finetune = recipe.finetune if args.finetune else None
+    if finetune and args.finetune_steps is not None:
+        finetune = dataclasses.replace(finetune, train=dataclasses.replace(finetune.train, steps=args.finetune_steps))
+    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert), finetune=finetune)
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -26,10 +26,30 @@ from bluevla.models.toolkit.drive_train import Dataset, TrainConfig, make_datase
 GATE_CALIBRATION_FRAMES = 96
 
 
+# Training seeds (100-999, racetrack) whose route starts close behind a slow car: drive_data.close_starts over
+# range(100, 1000), 45 of the 900 (seeds 0-59 have one such start, the 30 evaluation routes five)
+RACETRACK_CLOSE_STARTS: tuple[int, ...] = (
+    103, 117, 168, 174, 186, 226, 271, 298, 342, 380, 382, 443, 445, 462, 485, 495, 500, 512, 518, 535, 541, 546,
+    580, 614, 623, 665, 697, 708, 772, 797, 832, 843, 847, 863, 877, 880, 897, 907, 922, 946, 957, 962, 964, 970, 995)
+
+
+@dataclass(frozen=True)
+class Finetune:
+    """A second training that goes on from the first one's weights, on its data plus the expert's routes of
+    `seeds` in `scenarios` (docs/drive_model.md: the racetrack's close starts)."""
+
+    scenarios: tuple[str, ...] = ("racetrack",)
+    seeds: tuple[int, ...] = RACETRACK_CLOSE_STARTS
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(
+        steps=1000, batch_size=16, lr=3e-4, warmup_steps=50, seed=0, log_every=25, prompt_speed_noise=4.0,
+        path_weight=3.0))
+
+
 @dataclass(frozen=True)
 class Recipe:
     """How the shipped `drive` weights are made (docs/drive_model.md): expert routes `episode = seed` of each
-    scenario for the training and held-out seeds, then one training from `train.seed`."""
+    scenario for the training and held-out seeds, one training from `train.seed`, then `finetune` from its
+    weights."""
 
     scenarios: tuple[str, ...] = ("highway", "merge", "racetrack", "exit")
     train_seeds: tuple[int, ...] = tuple(range(60))
@@ -41,6 +61,8 @@ class Recipe:
     # the labelling expert: the shipped weights' data were labelled before the merging-leader and "alongside"
     # rules (ExpertConfig); `reproduce --expert latest` collects with them (measured: docs/drive_model.md)
     expert: ExpertConfig = field(default_factory=lambda: SHIPPED_LABELS)
+    # then a fine-tune with more racetrack routes that start close behind a slow car (None: the first training only)
+    finetune: Finetune | None = field(default_factory=Finetune)
 
 
 SHIPPED_LABELS = ExpertConfig(merging_leaders=False, name_alongside=False)
@@ -96,19 +118,29 @@ def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path
 
 def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe = SHIPPED_RECIPE, *,
               workers: int = 1, progress: bool = True) -> dict[str, Any]:
-    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (a finished collection of the
-    same routes, camera size and noise is kept: a rerun after an interrupted training does not drive the routes
-    again), then train and ship into `out_dir`; the loss log and summary go to work_dir."""
+    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (and the fine-tune's into
+    work_dir/extra; a finished collection of the same routes, camera size and noise is kept: a rerun after an
+    interrupted training does not drive the routes again), then train (into work_dir/base when a fine-tune
+    follows), fine-tune and ship into `out_dir`; the loss logs and summary go to work_dir."""
     work_dir = Path(work_dir)
-    for name, seeds in (("val", recipe.val_seeds), ("data", recipe.train_seeds)):
+    ft = recipe.finetune
+    folders = [("val", recipe.scenarios, recipe.val_seeds), ("data", recipe.scenarios, recipe.train_seeds)]
+    for name, scenarios, seeds in folders + ([("extra", ft.scenarios, ft.seeds)] if ft else []):
         folder = work_dir / name
-        if _collected(folder, recipe.scenarios, seeds, cfg.camera_size, cfg.camera_view, recipe.expert):
+        if _collected(folder, scenarios, seeds, cfg.camera_size, cfg.camera_view, recipe.expert):
             continue
-        collect(list(recipe.scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress,
+        collect(list(scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress,
                 camera_view=cfg.camera_view, expert=recipe.expert)
-    summary = run_training(cfg, work_dir / "data", work_dir / "val", out_dir, recipe.train,
+    first_out = work_dir / "base" if ft else out_dir
+    summary = run_training(cfg, work_dir / "data", work_dir / "val", first_out, recipe.train,
                            log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
-    summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train)}
+    if ft:
+        base = summary
+        summary = run_training(cfg, [work_dir / "data", work_dir / "extra"], work_dir / "val", out_dir, ft.train,
+                               log_path=work_dir / "finetune_log.jsonl", progress=progress, init_dir=first_out)
+        summary["base"] = {k: base[k] for k in ("first", "last", "train_minutes", "validation") if k in base}
+    summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train),
+                         "finetune": dataclasses.asdict(ft) if ft else None}
     (work_dir / "train.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -20,7 +20,7 @@ from bluevla.models.prompt import PromptBuilder
 from bluevla.models.toolkit.drive_batch import layout, losses, packed_forward
 from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
 from bluevla.models.toolkit.drive_eval import _by_scenario, template, token_accuracy
-from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Recipe, _collected, reproduce
+from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Finetune, Recipe, _collected, reproduce
 from bluevla.models.toolkit.drive_train import (
     MAX_BUCKET_BOOST,
     Dataset,
@@ -289,11 +289,17 @@ def test_shards_of_several_folders_load_in_the_order_given(tmp_path):
 
 def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path):
     pytest.importorskip("highway_env")
-    recipe = Recipe(scenarios=("highway",), train_seeds=(0,), val_seeds=(90,),
-                    train=TrainConfig(steps=3, batch_size=4, lr=1e-3, warmup_steps=1, seed=0, log_every=1,
-                                      bf16_autocast=False))
+    quick = TrainConfig(steps=3, batch_size=4, lr=1e-3, warmup_steps=1, seed=0, log_every=1, bf16_autocast=False)
+    recipe = Recipe(scenarios=("highway",), train_seeds=(0,), val_seeds=(90,), train=quick,
+                    finetune=Finetune(scenarios=("highway",), seeds=(1,), train=dataclasses.replace(quick, steps=2)))
     work, out = tmp_path / "work", tmp_path / "drive"
     summary = reproduce(SMALL, work, out, recipe, progress=False)
+    # the fine-tune went on from the first training's weights, on both folders of shards
+    assert summary["init"] == str(work / "base") and (work / "base" / "model.safetensors").is_file()
+    assert summary["data"] == [str(work / "data"), str(work / "extra")]
+    assert (work / "extra" / "highway_s001.npz").is_file()
+    assert summary["base"]["last"]["step"] == 2 and summary["last"]["step"] == 1
+    assert len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
     with np.load(work / "data" / "highway_s000.npz", allow_pickle=False) as shard:
         assert shard["images"].shape[1:] == (*SMALL.camera_size, 3) and len(shard["text"]) > 20
         assert all(str(t).startswith(("Keeping the lane at", "Slowing down for the", "Waiting for a gap"))
@@ -304,6 +310,7 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert len(logged) >= 3 and all(np.isfinite(row["loss"]) for row in logged)
     written = json.loads((work / "train.json").read_text())
     assert written["recipe"]["train_seeds"] == [0] and written["recipe"]["train"]["steps"] == 3
+    assert written["recipe"]["finetune"]["seeds"] == [1] and written["recipe"]["finetune"]["train"]["steps"] == 2
     assert summary["gate"]["frames"] > 0
     # a rerun keeps what is collected (the same routes, camera and noise) and drives again otherwise
     hw, view = SMALL.camera_size, SMALL.camera_view
@@ -332,6 +339,28 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
     assert recipe == {k: shipped.get(k, defaults[k]) for k in recipe}
     assert not set(SHIPPED_RECIPE.train_seeds) & set(SHIPPED_RECIPE.val_seeds)
     assert max(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) < EVAL_SEED_FLOOR
+    # and the fine-tune that followed it (reports/drive_finetune.json), on routes disjoint from the others
+    finetune = json.loads((Path(__file__).parents[4] / "reports" / "drive_finetune.json").read_text())["config"]
+    recipe = dataclasses.asdict(SHIPPED_RECIPE.finetune.train)
+    assert recipe.pop("bf16_autocast") is None and isinstance(finetune.pop("bf16_autocast"), bool)
+    assert recipe == finetune
+    extra = set(SHIPPED_RECIPE.finetune.seeds)
+    assert not extra & set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) and max(extra) < EVAL_SEED_FLOOR
+
+
+def test_close_starts_are_the_racetrack_routes_that_start_behind_a_slow_car():
+    pytest.importorskip("highway_env")
+    from bluevla.models.toolkit.drive_data import close_starts, racetrack_start
+    from bluevla.models.toolkit.drive_ship import RACETRACK_CLOSE_STARTS
+
+    assert close_starts(list(range(60))) == [52]  # the one such start in seeds 0-59 (docs/drive_model.md)
+    start = racetrack_start(52)
+    assert 8.0 < start["gap_m"] < 22.0 and start["front_speed"] < start["ego_speed"] - 2.0
+    far = racetrack_start(0)
+    assert far["gap_m"] >= 22.0 or far["front_speed"] >= 7.8
+    # the fine-tune's routes are close_starts' choice (checked on a slice of its range: ~5 s per 100 seeds)
+    assert close_starts(list(range(100, 300))) == [s for s in RACETRACK_CLOSE_STARTS if s < 300]
+    assert min(RACETRACK_CLOSE_STARTS) >= 100 and max(RACETRACK_CLOSE_STARTS) < EVAL_SEED_FLOOR
 
 
 def test_the_drive_preset_is_the_shipped_weights_config_so_reproduce_rebuilds_them():
