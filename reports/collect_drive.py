@@ -57,8 +57,8 @@ report = {
                 f"reports/measure_drive.sh && python reports/collect_drive.py {out} {report_path}"),
     "notes": ("drive preset (models/weights/drive)" if shipped else
               "a candidate backbone (measure_drive.sh BACKBONE=DIR), not the shipped weights,") +
-             " served by bluevla serve; run seed 1000 (reset seeds 1000000 + "
-             "episode), disjoint from the training seeds 0-59 and held-out shards 90-93. expert / lane-keeper rows "
+             " served by bluevla serve; run seed 1000 (reset seeds 1000000 + episode), disjoint from the training "
+             "seeds (0-59; the racetrack close starts, 100-999) and held-out shards 90-93. expert / lane-keeper rows "
              "are reports/sim_fairness.json (30 routes, same seed); tiny-random-direct: the random tiny preset.",
     "served": served,
     "scenarios": table,
