@@ -125,36 +125,36 @@ def _driving_policy(backbone: str) -> Any:
     return _POLICIES[backbone]
 
 
-def racetrack_start(seed: int) -> dict[str, float]:
-    """The racetrack's start for training route `episode = seed` (traffic seed `seed`), from the env's reset alone:
-    the gap (centre to centre, along the track) from the ego to highway-env's "front vehicle", which starts on the
-    first bend, in the ego's lane, at 6-9 m/s, while the ego starts at 10 m/s 8-70 m behind it."""
+def racetrack_starts(seeds: list[int]) -> list[dict[str, float]]:
+    """The racetrack's start for each training route `episode = seed` (traffic seed `seed`), from the env's reset
+    alone (one env, reset per seed): the gap (centre to centre, along the track) from the ego to highway-env's
+    "front vehicle", which starts on the first bend, in the ego's lane, at 6-9 m/s, while the ego starts at 10 m/s
+    8-70 m behind it."""
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, reset_seed
 
     sc = get_scenario("racetrack")
-    env = make_env(sc, env_config(sc, seed, (64, 128), duration_s=1e6))
+    env = make_env(sc, env_config(sc, 0, (64, 128), duration_s=1e6))  # the racetrack's config is the same per episode
+    out = []
     try:
-        env.reset(seed=reset_seed(seed, seed))
-        u = env.unwrapped
-        ego, front = u.vehicle, u.road.vehicles[1]
-        lane = u.road.network.get_lane(ego.lane_index)
-        ahead = lane.length - float(lane.local_coordinates(ego.position)[0])
-        gap = ahead + float(u.road.network.get_lane(front.lane_index).local_coordinates(front.position)[0])
-        return {"gap_m": float(gap), "ego_speed": float(ego.speed), "front_speed": float(front.speed)}
+        for seed in seeds:
+            env.reset(seed=reset_seed(seed, seed))
+            u = env.unwrapped
+            ego, front = u.vehicle, u.road.vehicles[1]
+            lane = u.road.network.get_lane(ego.lane_index)
+            ahead = lane.length - float(lane.local_coordinates(ego.position)[0])
+            gap = ahead + float(u.road.network.get_lane(front.lane_index).local_coordinates(front.position)[0])
+            out.append({"gap_m": float(gap), "ego_speed": float(ego.speed), "front_speed": float(front.speed)})
     finally:
         env.close()
+    return out
 
 
 def close_starts(seeds: list[int], max_gap_m: float = 22.0, max_front_speed: float = 7.8) -> list[int]:
-    """The seeds whose racetrack route starts close behind a slow car (`racetrack_start`): the expert brakes at
+    """The seeds whose racetrack route starts close behind a slow car (`racetrack_starts`): the expert brakes at
     once, a start that 1 of the 60 training routes of seeds 0-59 has and 5 of the 30 evaluation routes
     (docs/drive_model.md)."""
-    out = []
-    for seed in seeds:
-        start = racetrack_start(seed)
-        if start["gap_m"] < max_gap_m and start["front_speed"] < max_front_speed:
-            out.append(seed)
-    return out
+    return [seed for seed, start in zip(seeds, racetrack_starts(seeds))
+            if start["gap_m"] < max_gap_m and start["front_speed"] < max_front_speed]
 
 
 def shard_name(scenario: str, seed: int) -> str:

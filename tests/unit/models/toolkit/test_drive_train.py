@@ -350,14 +350,14 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
 
 def test_close_starts_are_the_racetrack_routes_that_start_behind_a_slow_car():
     pytest.importorskip("highway_env")
-    from bluevla.models.toolkit.drive_data import close_starts, racetrack_start
+    from bluevla.models.toolkit.drive_data import close_starts, racetrack_starts
     from bluevla.models.toolkit.drive_ship import RACETRACK_CLOSE_STARTS
 
     assert close_starts(list(range(60))) == [52]  # the one such start in seeds 0-59 (docs/drive_model.md)
-    start = racetrack_start(52)
+    start, far = racetrack_starts([52, 0])
     assert 8.0 < start["gap_m"] < 22.0 and start["front_speed"] < start["ego_speed"] - 2.0
-    far = racetrack_start(0)
     assert far["gap_m"] >= 22.0 or far["front_speed"] >= 7.8
+    assert racetrack_starts([0]) == [far]  # a reset per seed: the same start whatever came before
     # the fine-tune's routes are close_starts' choice (checked on a slice of its range: ~5 s per 100 seeds)
     assert close_starts(list(range(100, 300))) == [s for s in RACETRACK_CLOSE_STARTS if s < 300]
     assert min(RACETRACK_CLOSE_STARTS) >= 100 and max(RACETRACK_CLOSE_STARTS) < EVAL_SEED_FLOOR
