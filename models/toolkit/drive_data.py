@@ -157,6 +157,56 @@ def close_starts(seeds: list[int], max_gap_m: float = 22.0, max_front_speed: flo
             if start["gap_m"] < max_gap_m and start["front_speed"] < max_front_speed]
 
 
+MERGE_RAMP_END_X = 230.0  # merge-v0's acceleration lane ends near x = 230 m; the route ends at x = 365
+
+
+def merge_drives(seeds: list[int], expert: ExpertConfig | None = None, *,
+                 run_seed: int | None = None) -> list[dict[str, Any]]:
+    """The clean expert's drive of merge route `episode = seed` (traffic seed `seed`; with `run_seed`, route
+    `episode = seed` of that evaluation run), through `bluevla sim`'s episode loop without rendering (~2 s a
+    route): decisions taken, the slowest speed past the ramp (x > MERGE_RAMP_END_X) and the outcome."""
+    from bluevla.clients.sim.episode import run_episode
+    from bluevla.clients.sim.expert import Expert
+    from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
+
+    sc = get_scenario("merge")
+    out = []
+    for seed in seeds:
+        traffic = seed if run_seed is None else run_seed
+        env = make_env(sc, env_config(sc, seed, (64, 128), duration_s=1e6))
+        driver = Expert(expert or ExpertConfig())
+        speeds: list[tuple[float, float]] = []  # (x, speed) per decision
+
+        def infer(obs: dict, driver: Expert = driver, speeds: list[tuple[float, float]] = speeds) -> dict:
+            ego = driver.env.vehicle
+            speeds.append((float(ego.position[0]), float(ego.speed)))
+            return driver.infer(obs)
+
+        try:
+            ran = run_episode(env, sc, seed, seed=traffic, mode="direct", route_id=route_id("merge", seed),
+                              infer=infer, camera_hw=(64, 128), on_start=driver.begin, render=False)
+        finally:
+            env.close()
+        past = [v for x, v in speeds if x > MERGE_RAMP_END_X]
+        out.append({"decisions": len(speeds), "status": ran.result.status,
+                    "min_speed_past_ramp": min(past) if past else None})
+    return out
+
+
+def is_slow_merge(drive: dict[str, Any], min_decisions: int = 84, max_speed: float = 15.5) -> bool:
+    """Whether one of `merge_drives`' drives has the clean expert stuck behind a slower car past the ramp: it
+    slows below `max_speed` there and needs `min_decisions` or more (the 17 s routes of docs/drive_model.md, where
+    the model rear-ended that car)."""
+    slowest = drive["min_speed_past_ramp"]
+    return (drive["status"] == "Completed" and drive["decisions"] >= min_decisions and slowest is not None
+            and slowest < max_speed)
+
+
+def slow_merges(seeds: list[int], expert: ExpertConfig | None = None) -> list[int]:
+    """The seeds whose merge route is a slow merge (`is_slow_merge`); 7 of the 60 training routes of seeds 0-59."""
+    return [seed for seed, drive in zip(seeds, merge_drives(seeds, expert)) if is_slow_merge(drive)]
+
+
 def shard_name(scenario: str, seed: int) -> str:
     """The file one collected route is written to (and looked for)."""
     return f"{scenario}_s{seed:03d}.npz"

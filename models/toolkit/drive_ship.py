@@ -32,14 +32,23 @@ RACETRACK_CLOSE_STARTS: tuple[int, ...] = (
     103, 117, 168, 174, 186, 226, 271, 298, 342, 380, 382, 443, 445, 462, 485, 495, 500, 512, 518, 535, 541, 546,
     580, 614, 623, 665, 697, 708, 772, 797, 832, 843, 847, 863, 877, 880, 897, 907, 922, 946, 957, 962, 964, 970, 995)
 
+# Training seeds (100-299, merge) whose route has the clean expert stuck behind a slower car past the ramp:
+# drive_data.slow_merges over range(100, 300), 51 of the 200 (seeds 0-59 have 7; the 30 evaluation routes of run
+# seed 1000 have 5, of run seed 2000 7, and these 12 are where the model's 8 merge collisions of both runs were)
+MERGE_SLOW_LEADERS: tuple[int, ...] = (
+    101, 102, 103, 114, 116, 118, 123, 127, 131, 138, 141, 143, 149, 158, 162, 163, 169, 171, 173, 176, 178, 179,
+    180, 181, 187, 189, 192, 197, 199, 202, 216, 223, 228, 235, 237, 243, 245, 248, 252, 255, 258, 259, 263, 266,
+    272, 279, 284, 291, 293, 296, 299)
+
 
 @dataclass(frozen=True)
 class Finetune:
-    """A second training that goes on from the first one's weights, on its data plus the expert's routes of
-    `seeds` in `scenarios` (docs/drive_model.md: the racetrack's close starts)."""
+    """A second training that goes on from the first one's weights, on its data plus the expert's `routes`:
+    (scenario, seeds) pairs, each collected into its own folder (docs/drive_model.md: the racetrack's close starts,
+    the merges behind a slower car)."""
 
-    scenarios: tuple[str, ...] = ("racetrack",)
-    seeds: tuple[int, ...] = RACETRACK_CLOSE_STARTS
+    routes: tuple[tuple[str, tuple[int, ...]], ...] = (("racetrack", RACETRACK_CLOSE_STARTS),
+                                                      ("merge", MERGE_SLOW_LEADERS))
     train: TrainConfig = field(default_factory=lambda: TrainConfig(
         steps=1000, batch_size=16, lr=3e-4, warmup_steps=50, seed=0, log_every=25, prompt_speed_noise=4.0,
         path_weight=3.0))
@@ -61,7 +70,8 @@ class Recipe:
     # the labelling expert: the shipped weights' data were labelled before the merging-leader and "alongside"
     # rules (ExpertConfig); `reproduce --expert latest` collects with them (measured: docs/drive_model.md)
     expert: ExpertConfig = field(default_factory=lambda: SHIPPED_LABELS)
-    # then a fine-tune with more racetrack routes that start close behind a slow car (None: the first training only)
+    # then a fine-tune with more routes of two situations the first training rarely saw (None: the first training
+    # only): racetrack starts close behind a slow car, merges stuck behind a slower car past the ramp
     finetune: Finetune | None = field(default_factory=Finetune)
 
 
@@ -118,14 +128,15 @@ def run_training(cfg: BackboneConfig, data_dir: Path | list[Path], val_dir: Path
 
 def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe = SHIPPED_RECIPE, *,
               workers: int = 1, progress: bool = True) -> dict[str, Any]:
-    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (and the fine-tune's into
-    work_dir/extra; a finished collection of the same routes, camera size and noise is kept: a rerun after an
-    interrupted training does not drive the routes again), then train (into work_dir/base when a fine-tune
+    """Collect `recipe`'s training and held-out shards into work_dir/{data,val} (and the fine-tune's routes into
+    work_dir/extra_<scenario>; a finished collection of the same routes, camera size and noise is kept: a rerun
+    after an interrupted training does not drive the routes again), then train (into work_dir/base when a fine-tune
     follows), fine-tune and ship into `out_dir`; the loss logs and summary go to work_dir."""
     work_dir = Path(work_dir)
     ft = recipe.finetune
     folders = [("val", recipe.scenarios, recipe.val_seeds), ("data", recipe.scenarios, recipe.train_seeds)]
-    for name, scenarios, seeds in folders + ([("extra", ft.scenarios, ft.seeds)] if ft else []):
+    extra = [(f"extra_{scenario}", (scenario,), seeds) for scenario, seeds in (ft.routes if ft else ())]
+    for name, scenarios, seeds in folders + extra:
         folder = work_dir / name
         if _collected(folder, scenarios, seeds, cfg.camera_size, cfg.camera_view, recipe.expert):
             continue
@@ -136,8 +147,9 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
                            log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
     if ft:
         base = summary
-        summary = run_training(cfg, [work_dir / "data", work_dir / "extra"], work_dir / "val", out_dir, ft.train,
-                               log_path=work_dir / "finetune_log.jsonl", progress=progress, init_dir=first_out)
+        data = [work_dir / "data"] + [work_dir / name for name, _, _ in extra]
+        summary = run_training(cfg, data, work_dir / "val", out_dir, ft.train, log_path=work_dir / "finetune_log.jsonl",
+                               progress=progress, init_dir=first_out)
         summary["base"] = {k: base[k] for k in ("first", "last", "train_minutes", "validation") if k in base}
     summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train),
                          "finetune": dataclasses.asdict(ft) if ft else None}

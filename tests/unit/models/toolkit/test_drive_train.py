@@ -291,13 +291,13 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     pytest.importorskip("highway_env")
     quick = TrainConfig(steps=3, batch_size=4, lr=1e-3, warmup_steps=1, seed=0, log_every=1, bf16_autocast=False)
     recipe = Recipe(scenarios=("highway",), train_seeds=(0,), val_seeds=(90,), train=quick,
-                    finetune=Finetune(scenarios=("highway",), seeds=(1,), train=dataclasses.replace(quick, steps=2)))
+                    finetune=Finetune(routes=(("highway", (1,)),), train=dataclasses.replace(quick, steps=2)))
     work, out = tmp_path / "work", tmp_path / "drive"
     summary = reproduce(SMALL, work, out, recipe, progress=False)
     # the fine-tune went on from the first training's weights, on both folders of shards
     assert summary["init"] == str(work / "base") and (work / "base" / "model.safetensors").is_file()
-    assert summary["data"] == [str(work / "data"), str(work / "extra")]
-    assert (work / "extra" / "highway_s001.npz").is_file()
+    assert summary["data"] == [str(work / "data"), str(work / "extra_highway")]
+    assert (work / "extra_highway" / "highway_s001.npz").is_file()
     assert summary["base"]["last"]["step"] == 2 and summary["last"]["step"] == 1
     assert len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
     with np.load(work / "data" / "highway_s000.npz", allow_pickle=False) as shard:
@@ -310,7 +310,8 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert len(logged) >= 3 and all(np.isfinite(row["loss"]) for row in logged)
     written = json.loads((work / "train.json").read_text())
     assert written["recipe"]["train_seeds"] == [0] and written["recipe"]["train"]["steps"] == 3
-    assert written["recipe"]["finetune"]["seeds"] == [1] and written["recipe"]["finetune"]["train"]["steps"] == 2
+    finetune = written["recipe"]["finetune"]
+    assert finetune["routes"] == [["highway", [1]]] and finetune["train"]["steps"] == 2
     assert summary["gate"]["frames"] > 0
     # a rerun keeps what is collected (the same routes, camera and noise) and drives again otherwise
     hw, view = SMALL.camera_size, SMALL.camera_view
@@ -344,8 +345,10 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
     recipe = dataclasses.asdict(SHIPPED_RECIPE.finetune.train)
     assert recipe.pop("bf16_autocast") is None and isinstance(finetune.pop("bf16_autocast"), bool)
     assert recipe == finetune
-    extra = set(SHIPPED_RECIPE.finetune.seeds)
-    assert not extra & set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) and max(extra) < EVAL_SEED_FLOOR
+    assert [scenario for scenario, _ in SHIPPED_RECIPE.finetune.routes] == ["racetrack", "merge"]
+    for _, seeds in SHIPPED_RECIPE.finetune.routes:
+        extra = set(seeds)
+        assert not extra & set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) and max(extra) < EVAL_SEED_FLOOR
 
 
 def test_close_starts_are_the_racetrack_routes_that_start_behind_a_slow_car():
@@ -403,3 +406,17 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
         3, 50, 0.5, 0.99, 5e-4, 200, 4.0, 0.15, 2.0)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
+
+
+def test_slow_merges_are_the_merge_routes_stuck_behind_a_slower_car():
+    pytest.importorskip("highway_env")
+    from bluevla.models.toolkit.drive_data import is_slow_merge, merge_drives
+    from bluevla.models.toolkit.drive_ship import MERGE_SLOW_LEADERS, SHIPPED_LABELS
+
+    stuck, free = merge_drives([101, 104], SHIPPED_LABELS)  # ~2 s a route, no rendering
+    assert stuck["status"] == free["status"] == "Completed"
+    assert stuck["min_speed_past_ramp"] < 15.5 and stuck["decisions"] >= 84
+    assert free["min_speed_past_ramp"] >= 15.5 or free["decisions"] < 84
+    # the fine-tune's merge routes are slow_merges' choice: 101 is one, 104 is not
+    assert is_slow_merge(stuck) and not is_slow_merge(free)
+    assert 101 in MERGE_SLOW_LEADERS and 104 not in MERGE_SLOW_LEADERS and min(MERGE_SLOW_LEADERS) >= 100
