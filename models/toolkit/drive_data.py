@@ -170,26 +170,26 @@ def merge_drives(seeds: list[int], expert: ExpertConfig | None = None, *,
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
 
     sc = get_scenario("merge")
+    env = make_env(sc, env_config(sc, 0, (64, 128), duration_s=1e6))  # merge's config is the same per episode
     out = []
-    for seed in seeds:
-        traffic = seed if run_seed is None else run_seed
-        env = make_env(sc, env_config(sc, seed, (64, 128), duration_s=1e6))
-        driver = Expert(expert or ExpertConfig())
-        speeds: list[tuple[float, float]] = []  # (x, speed) per decision
+    try:
+        for seed in seeds:
+            driver = Expert(expert or ExpertConfig())
+            speeds: list[tuple[float, float]] = []  # (x, speed) per decision
 
-        def infer(obs: dict, driver: Expert = driver, speeds: list[tuple[float, float]] = speeds) -> dict:
-            ego = driver.env.vehicle
-            speeds.append((float(ego.position[0]), float(ego.speed)))
-            return driver.infer(obs)
+            def infer(obs: dict, driver: Expert = driver, speeds: list[tuple[float, float]] = speeds) -> dict:
+                ego = driver.env.vehicle
+                speeds.append((float(ego.position[0]), float(ego.speed)))
+                return driver.infer(obs)
 
-        try:
-            ran = run_episode(env, sc, seed, seed=traffic, mode="direct", route_id=route_id("merge", seed),
-                              infer=infer, camera_hw=(64, 128), on_start=driver.begin, render=False)
-        finally:
-            env.close()
-        past = [v for x, v in speeds if x > MERGE_RAMP_END_X]
-        out.append({"decisions": len(speeds), "status": ran.result.status,
-                    "min_speed_past_ramp": min(past) if past else None})
+            ran = run_episode(env, sc, seed, seed=seed if run_seed is None else run_seed, mode="direct",
+                              route_id=route_id("merge", seed), infer=infer, camera_hw=(64, 128),
+                              on_start=driver.begin, render=False)  # run_episode resets the env per route
+            past = [v for x, v in speeds if x > MERGE_RAMP_END_X]
+            out.append({"decisions": len(speeds), "status": ran.result.status,
+                        "min_speed_past_ramp": min(past) if past else None})
+    finally:
+        env.close()
     return out
 
 
