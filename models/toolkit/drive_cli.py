@@ -116,6 +116,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--text-weight", dest="text_weight", type=float, default=1.0, metavar="W",
                    help="weight of the commentary's cross-entropy against the L1 terms "
                         "(drive_train.TrainConfig.text_weight) [1]")
+    t.add_argument("--text-speed-from-prompt", dest="text_speed_from_prompt", action="store_true",
+                   help="with --prompt-speed-noise: the training commentary states the prompt's (noisy) speed, "
+                        "not the true one (drive_train.TrainConfig.text_speed_from_prompt) [the true speed]")
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -187,7 +190,8 @@ def _train(args: argparse.Namespace) -> int:
     c = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, log_every=args.log_every,
                     warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema,
                     prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel,
-                    path_weight=args.path_weight, text_weight=args.text_weight)
+                    path_weight=args.path_weight, text_weight=args.text_weight,
+                    text_speed_from_prompt=args.text_speed_from_prompt)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ from bluevla.models.prompt import PromptBuilder
 from bluevla.models.tokenizer import EOS
 from bluevla.models.toolkit.drive_batch import Losses, Sample, losses
 
+SPOKEN_SPEED = re.compile(r"at \d+ m/s\.")  # the ego's speed in the expert's commentary (clients/sim/expert.py)
 STUCK_SPEED_M_S = 1.0  # frames of an expert stopped for a "bend" (its rare blocked routes) teach nothing good
 
 
@@ -61,6 +63,11 @@ class TrainConfig:
     # fast scenarios' speeds (merge, highway: 20-30 m/s) more than the racetrack's (6-12 m/s). Measured on seed 0 at
     # 0.15: merge solved as with 4 m/s, the racetrack lost all the same (docs/drive_model.md).
     prompt_speed_noise_rel: float = 0.0
+    # The commentary states the ego's speed ("Keeping the lane at 14 m/s."). With noise on the prompt's speed the
+    # true speed in the text cannot be read from the prompt, and the model learns to guess it from the picture
+    # (19.5 % of the shipped weights' speed numbers right, teacher-forced). True: the training text states the speed
+    # the prompt states, rounded as the expert rounds (the expert's own text where the prompt is exact).
+    text_speed_from_prompt: bool = False
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -101,12 +108,13 @@ class SampleMaker:
     """Dataset rows → tokenised `Sample`s, exactly as the policy would build the prompt for that frame."""
 
     def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
-                 seed: int = 0):
+                 seed: int = 0, text_speed_from_prompt: bool = False):
         self.model, self.cfg = model, model.cfg
         self.prompts = PromptBuilder(model.tokenizer)
         self._text_cache: dict[str, torch.Tensor] = {}
         # `TrainConfig.prompt_speed_noise` and `_rel`; both 0 build the policy's exact prompts
         self.speed_noise, self.speed_noise_rel = speed_noise, speed_noise_rel
+        self.text_speed_from_prompt = text_speed_from_prompt  # `TrainConfig.text_speed_from_prompt`
         self._rng = np.random.default_rng([seed, 1])  # its own stream: the batch order's stays unchanged
 
     @property
@@ -127,6 +135,13 @@ class SampleMaker:
             ids = self._text_cache[text] = torch.tensor(ids, dtype=torch.long)
         return ids
 
+    def spoken(self, text: str, prompt_speed: float) -> str:
+        """The commentary to train on: the expert's, with its speed ("at N m/s") restated as the prompt's speed
+        when `text_speed_from_prompt` (the same text where the prompt is exact)."""
+        if not (self.text_speed_from_prompt and self.noisy):
+            return text
+        return SPOKEN_SPEED.sub(f"at {prompt_speed:.0f} m/s.", text)
+
     def __call__(self, data: Dataset, i: int) -> Sample:
         cfg = self.cfg
         tiles = preprocess(data.images[i], tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
@@ -136,7 +151,7 @@ class SampleMaker:
             pixels=torch.from_numpy(tiles.pixels),
             prompt_ids=self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile),
             target_points=torch.from_numpy(np.asarray(data.target_points[i], np.float32)),
-            text_ids=self.text_ids(str(data.text[i])),
+            text_ids=self.text_ids(self.spoken(str(data.text[i]), speed)),
             route=torch.from_numpy(np.asarray(data.route[i], np.float32)),
             speed_wps=torch.from_numpy(np.asarray(data.speed_wps[i], np.float32)),
         )
@@ -243,7 +258,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
         raise ValueError(f"init: its config ({init.cfg.name}) differs from the preset being trained ({cfg.name})")
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
-    make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed)
+    make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed,
+                       text_speed_from_prompt=c.text_speed_from_prompt)
     # validation sees the prompts the policy builds
     exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]

@@ -108,6 +108,28 @@ def test_prompt_speed_noise_blurs_only_the_training_prompts_reproducibly():
     assert 0.7 < np.std(slow) < 1.3 and 4.0 < np.std(fast) < 6.0
 
 
+def test_the_commentary_can_state_the_speed_the_noisy_prompt_states():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(8)
+    builder = PromptBuilder(model.tokenizer)
+    n_image = len(SampleMaker(model)(data, 0).pixels) * model.cfg.tokens_per_tile
+    spoken = SampleMaker(model, speed_noise=3.0, seed=7, text_speed_from_prompt=True)
+    twin = SampleMaker(model, speed_noise=3.0, seed=7)  # the same noise draws, the expert's own text
+    for i in range(len(data)):
+        sample, plain = spoken(data, i), twin(data, i)
+        assert torch.equal(sample.prompt_ids, plain.prompt_ids)
+        text = model.tokenizer.decode(sample.text_ids.tolist())
+        if str(data.text[i]).startswith("Keeping"):  # "at N m/s.": N is the prompt's speed, rounded
+            prompted = next(v / 10 for v in range(400) if torch.equal(builder.ids(v / 10, n_image), sample.prompt_ids))
+            assert f"at {prompted:.0f} m/s." in text
+        else:  # no speed in the sentence: the expert's text unchanged
+            assert torch.equal(sample.text_ids, plain.text_ids)
+    assert any(not torch.equal(spoken(data, i).text_ids, twin(data, i).text_ids) for i in range(len(data)))
+    exact = SampleMaker(model, text_speed_from_prompt=True)  # exact prompts: the expert's text, whatever it says
+    assert all(torch.equal(exact(data, i).text_ids, SampleMaker(model)(data, i).text_ids) for i in range(len(data)))
+
+
 def test_path_weight_scales_the_route_l1_in_the_total_only():
     torch.manual_seed(0)
     model = build_backbone(SMALL)
