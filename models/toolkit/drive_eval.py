@@ -5,16 +5,19 @@ exact match: the decoded text equals the expert's; plus how many answers end wit
 Where the errors come from: the template (the text with its numbers masked, "Slowing down for the car ahead, #
 m away.") says which reason the model gave; `template_match` is the share of frames that give the expert's
 reason, with the token accuracy of those frames and of the others, the commonest confusions, and both measures per
-scenario.
+scenario. `teacher_forced` splits the commentary's next-token accuracy and cross-entropy (expert's text fed in,
+exact prompts) by the kind of token: the first word (keep / slow / wait), the reason after "for the", the ego's
+speed ("at N m/s"), a distance ("N m away"), and the rest, with each kind's share of the cross-entropy.
 """
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from bluevla.models.toolkit.drive_data import template
 
@@ -62,7 +65,48 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
             "token_accuracy_template_match": _mean_where(acc, same, True),
             "token_accuracy_template_mismatch": _mean_where(acc, same, False),
             "confusions": [{"expert": e, "model": m, "frames": n} for (e, m), n in confusions.most_common(6)],
-            "by_scenario": _by_scenario(data.scenario[idx], acc, same), "examples": examples}
+            "by_scenario": _by_scenario(data.scenario[idx], acc, same),
+            "teacher_forced": teacher_forced_by_kind(policy.model, data, idx), "examples": examples}
+
+
+def token_kind(pieces: list[str], j: int) -> str:
+    """What commentary token j (of the decoded `pieces`, EOS included) says: "first", "reason", "speed",
+    "distance" or "other"."""
+    if j == 0:
+        return "first"
+    if any(ch.isdigit() for ch in pieces[j]):
+        rest = "".join(pieces[j:]).lstrip("0123456789 -")
+        return "speed" if rest.startswith("m/s") else "distance"
+    return "reason" if "".join(pieces[:j]).endswith("for the") else "other"
+
+
+@torch.no_grad()
+def teacher_forced_by_kind(model, data, idx: np.ndarray, batch_size: int = 16) -> dict[str, dict[str, float]]:
+    """Next-token accuracy and cross-entropy on the expert's commentary (teacher-forced, exact prompts) per
+    `token_kind`, each kind's share of the total cross-entropy, over rows `idx` of `data`."""
+    from bluevla.models.toolkit.drive_batch import packed_forward
+    from bluevla.models.toolkit.drive_train import SampleMaker
+
+    make, tok, n_q = SampleMaker(model), model.tokenizer, model.cfg.num_queries
+    count: dict[str, int] = defaultdict(int)
+    nats: dict[str, float] = defaultdict(float)
+    hits: dict[str, int] = defaultdict(int)
+    for start in range(0, len(idx), batch_size):
+        samples = [make(data, int(i)) for i in idx[start:start + batch_size]]
+        _, hidden, sizes = packed_forward(model, samples)
+        for h, s, (t, n_text) in zip(hidden, samples, sizes):
+            logits = model.logits(torch.cat([h[t - 1:t], h[t + n_q:t + n_q + n_text - 1]])).float()
+            ce = torch.nn.functional.cross_entropy(logits, s.text_ids, reduction="none").tolist()
+            right = (logits.argmax(-1) == s.text_ids).tolist()
+            pieces = [tok.decode([i]) for i in s.text_ids.tolist()]
+            for j in range(len(pieces)):
+                kind = token_kind(pieces, j)
+                count[kind] += 1
+                nats[kind] += ce[j]
+                hits[kind] += right[j]
+    total = max(sum(nats.values()), 1e-12)
+    return {k: {"tokens": count[k], "accuracy": hits[k] / count[k], "ce": nats[k] / count[k],
+                "share_of_ce": nats[k] / total} for k in sorted(count)}
 
 
 def _by_scenario(scenarios: np.ndarray, acc: list[float], same: list[bool]) -> dict[str, dict[str, float]]:

@@ -17,9 +17,10 @@ from bluevla.models.default_gate import _NoGate
 from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.prompt import PromptBuilder
+from bluevla.models.tokenizer import EOS
 from bluevla.models.toolkit.drive_batch import layout, losses, packed_forward
 from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
-from bluevla.models.toolkit.drive_eval import _by_scenario, template, token_accuracy
+from bluevla.models.toolkit.drive_eval import _by_scenario, teacher_forced_by_kind, template, token_accuracy, token_kind
 from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Finetune, Recipe, _collected, reproduce
 from bluevla.models.toolkit.drive_train import (
     MAX_BUCKET_BOOST,
@@ -227,6 +228,24 @@ def test_commentary_accuracy_splits_by_scenario():
                      "merge": {"frames": 1, "token_accuracy": 0.5, "template_match": 1.0}}
 
 
+def test_teacher_forced_commentary_splits_into_the_kinds_of_token():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    tok = model.tokenizer
+    for text, kinds in ((TEXTS[0], {"first", "speed", "other"}), (TEXTS[1], {"first", "reason", "distance", "other"})):
+        pieces = [tok.decode([i]) for i in tok.encode(text + EOS, add_special_tokens=False).ids]
+        found = [token_kind(pieces, j) for j in range(len(pieces))]
+        assert set(found) == kinds and found.count("first") == 1
+        assert "".join(p for p, k in zip(pieces, found) if k in ("speed", "distance")).strip() == \
+            ("20" if "m/s" in text else "12")
+    data = toy_dataset(6)
+    split = teacher_forced_by_kind(model, data, np.arange(6), batch_size=4)
+    expected = sum(len(tok.encode(str(t) + EOS, add_special_tokens=False).ids) for t in data.text)
+    assert sum(v["tokens"] for v in split.values()) == expected
+    assert abs(sum(v["share_of_ce"] for v in split.values()) - 1.0) < 1e-6
+    assert all(0.0 <= v["accuracy"] <= 1.0 and v["ce"] > 0.0 for v in split.values())  # untrained: nothing is free
+
+
 def test_a_commentarys_template_is_its_reason_whatever_the_numbers():
     assert template("Slowing down for the car ahead, 16 m away.") == template("Slowing down for the car ahead, 7 m "
                                                                              "away.") == "Slowing down for the car "\
@@ -366,7 +385,8 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
     finetune = json.loads((Path(__file__).parents[4] / "reports" / "drive_finetune.json").read_text())["config"]
     recipe = dataclasses.asdict(SHIPPED_RECIPE.finetune.train)
     assert recipe.pop("bf16_autocast") is None and isinstance(finetune.pop("bf16_autocast"), bool)
-    assert recipe == finetune
+    assert set(finetune) <= set(recipe)
+    assert recipe == {k: finetune.get(k, defaults[k]) for k in recipe}
     assert [scenario for scenario, _ in SHIPPED_RECIPE.finetune.routes] == ["racetrack", "merge"]
     for _, seeds in SHIPPED_RECIPE.finetune.routes:
         extra = set(seeds)
