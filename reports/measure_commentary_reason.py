@@ -23,12 +23,12 @@ e.g. `drive WORK/data WORK/val` (the recipe's shards, `bluevla train-backbone co
 from __future__ import annotations
 
 import json
-import math
 import sys
 from collections import Counter
 
 import numpy as np
 import torch
+from measure_camera_view import view_ahead  # reports/: the frame's reach ahead along the ego's heading
 
 from bluevla.clients.sim.episode import run_episode
 from bluevla.clients.sim.expert import Expert, free_speed
@@ -48,14 +48,6 @@ def reason(text: str) -> str:
         if word in text:
             return key
     return text[:16]
-
-
-def view_ahead(heading: float, width_m: float, height_m: float, cx: float, cy: float) -> float:
-    """Metres from the ego to the edge of the world-aligned frame along its heading."""
-    c, s = math.cos(heading), math.sin(heading)
-    tx = (1 - cx) * width_m / c if c > 1e-9 else (-cx * width_m / c if c < -1e-9 else math.inf)
-    ty = (1 - cy) * height_m / s if s > 1e-9 else (-cy * height_m / s if s < -1e-9 else math.inf)
-    return min(tx, ty)
 
 
 class RecordingExpert(Expert):
