@@ -65,7 +65,8 @@ class TrainConfig:
     prompt_speed_noise_rel: float = 0.0
     # The commentary states the ego's speed ("Keeping the lane at 14 m/s."). With noise on the prompt's speed the
     # true speed in the text cannot be read from the prompt, and the model learns to guess it from the picture
-    # (19.5 % of the shipped weights' speed numbers right, teacher-forced). True: the training text states the speed
+    # (15.9 % of the shipped weights' speed numbers right teacher-forced, reports/drive_eval_text.json; and the flag
+    # did not teach the copy in 600 or 1000 steps: docs/drive_model.md). True: the training text states the speed
     # the prompt states, rounded as the expert rounds (the expert's own text where the prompt is exact).
     text_speed_from_prompt: bool = False
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
