@@ -94,6 +94,13 @@ def packed_forward(model, samples: list[Sample]) -> tuple[list[torch.Tensor], to
     return rows, out.last_hidden_state, sizes
 
 
+def commentary_logits(model, hidden: torch.Tensor, t: int, n_text: int) -> torch.Tensor:
+    """(L, vocab) logits predicting a packed row's L commentary tokens from its decoder outputs `hidden` (N, d):
+    at the last prompt position (T = `t`), then at each commentary token but the last (after the direct queries)."""
+    n_q = model.cfg.num_queries
+    return model.logits(torch.cat([hidden[t - 1:t], hidden[t + n_q:t + n_q + n_text - 1]]))
+
+
 def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0) -> Losses:
     """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens. `path_weight`
     scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs)."""
@@ -107,9 +114,7 @@ def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: 
             l1_route = F.l1_loss(route, s.route)
             bucket.append(l1_route + F.l1_loss(speed_wps, s.speed_wps))
             l1_routes.append(l1_route)
-        # predictors of the commentary: the last prompt position, then each commentary token but the last
-        predictors = torch.cat([h[t - 1:t], h[t + n_q:t + n_q + n_text - 1]])  # (L, d)
-        logits_all.append(model.logits(predictors))
+        logits_all.append(commentary_logits(model, h, t, n_text))
         targets_all.append(s.text_ids)
     logits, targets = torch.cat(logits_all), torch.cat(targets_all)
     ce = F.cross_entropy(logits.float(), targets)

@@ -84,10 +84,10 @@ def token_kind(pieces: list[str], j: int) -> str:
 def teacher_forced_by_kind(model, data, idx: np.ndarray, batch_size: int = 16) -> dict[str, dict[str, float]]:
     """Next-token accuracy and cross-entropy on the expert's commentary (teacher-forced, exact prompts) per
     `token_kind`, each kind's share of the total cross-entropy, over rows `idx` of `data`."""
-    from bluevla.models.toolkit.drive_batch import packed_forward
+    from bluevla.models.toolkit.drive_batch import commentary_logits, packed_forward
     from bluevla.models.toolkit.drive_train import SampleMaker
 
-    make, tok, n_q = SampleMaker(model), model.tokenizer, model.cfg.num_queries
+    make, tok = SampleMaker(model), model.tokenizer
     count: dict[str, int] = defaultdict(int)
     nats: dict[str, float] = defaultdict(float)
     hits: dict[str, int] = defaultdict(int)
@@ -95,7 +95,7 @@ def teacher_forced_by_kind(model, data, idx: np.ndarray, batch_size: int = 16) -
         samples = [make(data, int(i)) for i in idx[start:start + batch_size]]
         _, hidden, sizes = packed_forward(model, samples)
         for h, s, (t, n_text) in zip(hidden, samples, sizes):
-            logits = model.logits(torch.cat([h[t - 1:t], h[t + n_q:t + n_q + n_text - 1]])).float()
+            logits = commentary_logits(model, h, t, n_text).float()
             ce = torch.nn.functional.cross_entropy(logits, s.text_ids, reduction="none").tolist()
             right = (logits.argmax(-1) == s.text_ids).tolist()
             pieces = [tok.decode([i]) for i in s.text_ids.tolist()]
