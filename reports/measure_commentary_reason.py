@@ -11,9 +11,10 @@ e.g. `drive WORK/data WORK/val` (the recipe's shards, `bluevla train-backbone co
    language-mode text on the frame. Out: how often the model gives the expert's reason, by scenario and by the
    gap to the car the expert names, and whether that car lies within the frame.
 2. What one frame could tell: a small classifier from what a single frame shows (the ego's speed, the nearest
-   obstacle's gap, how far the frame reaches ahead, the binding bend's speed limit and distance, the cruise speed,
-   the scenario), cross-validated over the replayed routes' seeds, against the expert's reason; and the same plus
-   what it does not show (the obstacle's speed, the IDM terms).
+   obstacle's gap and whether the frame shows it, how far the frame reaches ahead, the scenario), cross-validated
+   over the replayed routes' seeds, against the expert's reason; then with more added, one set at a time: the
+   binding bend where the frame shows it, that bend wherever it is, the cruise and free-road speeds, the
+   obstacle's speed and the IDM terms (the last two sets are not in a frame; they are the expert's rules).
 3. Probes: a small classifier (one hidden layer of 64-128, fit on TRAIN_SHARDS frames, scored on VAL_SHARDS) from
    four inputs to the expert's reason: the prompt's state (speed, target points, scenario); that plus the expert's
    own action (route and speed waypoints: what it does); that plus the model's direct action instead; and the
@@ -31,7 +32,7 @@ import torch
 from measure_camera_view import view_ahead  # reports/: the frame's reach ahead along the ego's heading
 
 from bluevla.clients.sim.episode import run_episode
-from bluevla.clients.sim.expert import Expert, free_speed
+from bluevla.clients.sim.expert import Expert
 from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
 from bluevla.models import load_policy
 from bluevla.models.toolkit.drive_data import SCENARIO_IDS, NoiseConfig, PerturbedExpert, load_shards
@@ -50,38 +51,19 @@ def reason(text: str) -> str:
     return text[:16]
 
 
-class RecordingExpert(Expert):
-    """The expert, keeping the first rollout step's terms of each decision in `last`."""
-
-    def rollout(self, v, cruise, obstacles, route, station, limit):
-        distances, why = super().rollout(v, cruise, obstacles, route, station, limit)
-        c = self.config
-        v0 = max(free_speed(route, limit, station, cruise, c), 0.5)
-        ahead = (route.stations >= station) & (route.stations <= station + c.curve_preview_m)
-        curve_m, curve_limit = c.curve_preview_m, cruise
-        if ahead.any():  # the route point whose curve limit binds now (free_speed's minimum)
-            reach = np.sqrt(limit[ahead] ** 2 + 2.0 * c.comfort_decel * (route.stations[ahead] - station))
-            j = int(np.argmin(reach))
-            curve_m, curve_limit = float(route.stations[ahead][j] - station), float(limit[ahead][j])
-        gap = speed = None
-        interaction = 0.0
-        if obstacles:
-            gaps, speeds = np.array([o.gap_m for o in obstacles]), np.array([o.speed for o in obstacles])
-            wanted = c.min_gap_m + np.maximum(
-                v * c.time_headway_s + v * (v - speeds) / (2 * np.sqrt(c.max_accel * c.comfort_decel)), 0.0)
-            interaction = float(np.max((wanted / np.maximum(gaps, 0.1)) ** 2))
-            nearest = min(obstacles, key=lambda o: o.gap_m)
-            gap, speed = float(nearest.gap_m), float(nearest.speed)
-        self.last = {"why": why, "v": float(v), "gap": gap, "obstacle_speed": speed, "interaction": interaction,
-                     "free": 1.0 - (v / v0) ** c.delta, "v0": v0, "cruise": float(cruise), "curve_m": curve_m,
-                     "curve_limit": min(curve_limit, 40.0)}
-        return distances, why
+def expert_terms(expert: Expert, v: float) -> dict:
+    """The expert's last decision's terms (`decision_terms`) as the rows below use them: None where there is none."""
+    t = {k: (None if not np.isfinite(x) else float(x)) for k, x in expert.terms.items()}
+    return {"v": v, "gap": t["gap_m"], "obstacle_speed": t["obstacle_speed"], "interaction": t["interaction"],
+            "free": t["free"], "v0": t["v0"], "cruise": t["cruise"],
+            "curve_m": t["curve_m"] if t["curve_m"] is not None else expert.config.curve_preview_m,
+            "curve_limit": t["curve_limit"] if t["curve_limit"] is not None else min(t["cruise"], 40.0)}
 
 
 def replay(policy, scenario: str, seed: int, rows: list[dict]) -> None:
     hw = policy.model.cfg.camera_size
     sc = get_scenario(scenario)
-    expert = RecordingExpert(SHIPPED_LABELS)
+    expert = Expert(SHIPPED_LABELS)
     agent = PerturbedExpert(expert, NoiseConfig(), np.random.default_rng([seed, SCENARIO_IDS.get(scenario, 99)]))
     env = make_env(sc, env_config(sc, seed, hw, duration_s=1e6))
     cfg = env.unwrapped.config
@@ -92,8 +74,8 @@ def replay(policy, scenario: str, seed: int, rows: list[dict]) -> None:
         frame = Frame(obs["image"], float(obs["speed"]), np.asarray(obs["target_points"], np.float32),
                       mode="language")
         text = policy.infer(frame).text or ""
-        rows.append({**expert.last, "scenario": scenario, "seed": seed, "expert": reason(reply["text"]),
-                     "model": reason(text),
+        rows.append({**expert_terms(expert, float(obs["speed"])), "scenario": scenario, "seed": seed,
+                     "expert": reason(reply["text"]), "model": reason(text),
                      "ahead": view_ahead(float(expert.env.vehicle.heading), *size)})
         return reply
 
@@ -132,25 +114,42 @@ def replay_summary(rows: list[dict]) -> dict:
 
 
 def one_frame_ceiling(rows: list[dict]) -> dict:
-    """How well the expert's reason follows from single-frame quantities (and with the unseen ones added),
-    cross-validated: each replayed seed's routes scored by a classifier fit on the other seeds'."""
+    """How well the expert's reason follows from quantities of one decision, cross-validated: each replayed seed's
+    routes scored by a classifier fit on the other seeds'. From what a frame shows (the ego's speed, the nearest
+    obstacle's gap, whether it lies within the frame, how far the frame reaches ahead, the scenario) up, one
+    feature set at a time: plus the binding bend where the frame shows it; plus that bend wherever it is; plus the
+    cruise speed and the free-road speed `v0` (neither is in a frame or the prompt: v0 < cruise is the bend rule
+    itself); plus the obstacle's speed and the IDM terms (the obstacle rule itself)."""
     scenarios = sorted({r["scenario"] for r in rows})
     seeds = np.array([r["seed"] for r in rows])
     classes = sorted({r["expert"] for r in rows})
     y = np.array([classes.index(r["expert"]) for r in rows])
 
-    def seen(r: dict) -> list[float]:
+    def shown(r: dict) -> list[float]:
         gap = min(r["gap"], 80.0) if r["gap"] is not None else 80.0
-        return [r["v"], gap, float(r["gap"] is None), min(r["ahead"], 80.0), r["curve_limit"], r["curve_m"],
-                r["cruise"], r["v0"], float(gap + 2.5 < r["ahead"]), float(r["expert"] == "gap"),
+        return [r["v"], gap, float(r["gap"] is None), min(r["ahead"], 80.0), float(gap + 2.5 < r["ahead"]),
                 *[float(r["scenario"] == s) for s in scenarios]]
 
-    def unseen(r: dict) -> list[float]:
+    def bend_in_frame(r: dict) -> list[float]:
+        seen = r["curve_m"] < r["ahead"]
+        return [*shown(r), r["curve_limit"] if seen else 40.0, r["curve_m"] if seen else 80.0, float(seen)]
+
+    def bend(r: dict) -> list[float]:
+        return [*shown(r), r["curve_limit"], r["curve_m"]]
+
+    def speeds(r: dict) -> list[float]:
+        return [*bend(r), r["cruise"], r["v0"]]
+
+    def idm(r: dict) -> list[float]:
         speed = r["obstacle_speed"] if r["obstacle_speed"] is not None else r["v"]
-        return [*seen(r), speed, r["interaction"], r["free"]]
+        return [*speeds(r), speed, r["interaction"], r["free"]]
 
     out = {}
-    for name, make in (("what one frame shows", seen), ("plus the obstacle's speed and the IDM terms", unseen)):
+    for name, make in (("what one frame shows: speed, gap", shown), ("plus the bend where the frame shows it",
+                                                                      bend_in_frame),
+                       ("plus the bend wherever it is", bend), ("plus the cruise and free-road speeds (unseen)",
+                                                                speeds),
+                       ("plus the obstacle's speed and the IDM terms (unseen)", idm)):
         x = np.array([make(r) for r in rows], np.float32)
         right = np.zeros(len(rows), bool)
         for held in np.unique(seeds):

@@ -125,6 +125,7 @@ class Expert(_RouteDriver):
         super().__init__()
         self.config = config or ExpertConfig()
         self._curve_limit: np.ndarray | None = None  # (n,) m/s per route point
+        self.terms: dict[str, float] = {}  # the last decision's `decision_terms` (what its commentary rests on)
 
     def begin(self, env: Any, plan: Any) -> None:
         super().begin(env, plan)
@@ -151,6 +152,7 @@ class Expert(_RouteDriver):
         go = free_speed(route, limit, station + 10.0, cruise, c)
         obstacles = find_obstacles(self.env, route, station, v, go, c) + waits
         distances, why = self.rollout(v, cruise, obstacles, route, station, limit)
+        self.terms = decision_terms(v, cruise, obstacles, route, station, limit, c)
         along = ROUTE_SPACING_M * np.arange(1, ROUTE_POINTS + 1)
         path = world_to_ego(np.stack([route.point_at(station + d) for d in along]), xy, heading)  # (20, 2)
         wps = world_to_ego(np.stack([route.point_at(station + d) for d in distances]), xy, heading)  # (10, 2)
@@ -333,6 +335,35 @@ def curve_speed_limit(route: Route, lateral_accel: float) -> np.ndarray:
                     - route.stations[np.maximum(np.arange(len(heading)) - k, 0)], 1e-6)
     curvature = dh / ds  # 1/m
     return np.sqrt(lateral_accel / np.maximum(curvature, 1e-4))
+
+
+TERMS = ("gap_m", "obstacle_speed", "curve_m", "curve_limit", "v0", "cruise", "interaction", "free")
+
+
+def decision_terms(v: float, cruise: float, obstacles: list[Obstacle], route: Route, station: float,
+                   limit: np.ndarray, c: ExpertConfig) -> dict[str, float]:
+    """What a decision's reason rests on, at its first rollout step (`TERMS`, NaN where there is none): the nearest
+    obstacle's gap (m) and speed (m/s); the curve whose limit binds `free_speed` now, its distance (m) and speed
+    limit (m/s, at most 40); the free-road speed `v0` and the cruise speed; the IDM's interaction and free-road
+    terms (the "obstacle" reason: interaction above free-road, and braking)."""
+    v0 = max(free_speed(route, limit, station, cruise, c), 0.5)
+    ahead = (route.stations >= station) & (route.stations <= station + c.curve_preview_m)
+    curve_m = curve_limit = float("nan")
+    if ahead.any():  # the route point whose curve limit binds now (free_speed's minimum)
+        reach = np.sqrt(limit[ahead] ** 2 + 2.0 * c.comfort_decel * (route.stations[ahead] - station))
+        j = int(np.argmin(reach))
+        curve_m, curve_limit = float(route.stations[ahead][j] - station), float(min(limit[ahead][j], 40.0))
+    gap = speed = float("nan")
+    interaction = 0.0
+    if obstacles:
+        gaps, speeds = np.array([o.gap_m for o in obstacles]), np.array([o.speed for o in obstacles])
+        wanted = c.min_gap_m + np.maximum(
+            v * c.time_headway_s + v * (v - speeds) / (2 * np.sqrt(c.max_accel * c.comfort_decel)), 0.0)
+        interaction = float(np.max((wanted / np.maximum(gaps, 0.1)) ** 2))
+        nearest = min(obstacles, key=lambda o: o.gap_m)
+        gap, speed = float(nearest.gap_m), float(nearest.speed)
+    return {"gap_m": gap, "obstacle_speed": speed, "curve_m": curve_m, "curve_limit": curve_limit, "v0": float(v0),
+            "cruise": float(cruise), "interaction": interaction, "free": float(1.0 - (v / v0) ** c.delta)}
 
 
 def commentary(why: str, v: float, obstacles: list[Obstacle], *, alongside: bool = True) -> str:

@@ -16,7 +16,9 @@ expert would have done instead. An episode ends where the model's drive ends (a 
 
 Shards: one compressed npz per job (`<scenario>_s<seed>.npz`), arrays only (loaded with allow_pickle=False):
 images (n, H, W, 3) uint8, speed (n,), target_points (n, 2, 2), route (n, 20, 2), speed_wps (n, 10, 2) float32,
-text (n,) unicode, perturbed (n,) bool, frame (n,) int32; plus scalars scenario, seed, status.
+text (n,) unicode, perturbed (n,) bool, frame (n,) int32, terms (n, len(TERMS)) float32 (the expert's
+`decision_terms`: what each commentary's reason rests on, NaN where there is none; shards collected before they
+were recorded load with NaN); plus scalars scenario, seed, status.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from bluevla.clients.sim.expert import ExpertConfig
+from bluevla.clients.sim.expert import TERMS, ExpertConfig
 
 # Evaluation uses run seed 1000 and up (reports/, docs/simulator.md); training seeds must stay below this.
 EVAL_SEED_FLOOR = 1000
@@ -50,12 +52,15 @@ def template(text: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", text.strip())
 
 
-def label_row(obs: dict, clean: dict, *, perturbed: bool) -> dict[str, Any]:
-    """One recorded decision: what the sim sent (frame, speed, target points) and the expert's clean answer."""
+def label_row(obs: dict, clean: dict, *, perturbed: bool, terms: dict[str, float] | None = None) -> dict[str, Any]:
+    """One recorded decision: what the sim sent (frame, speed, target points), the expert's clean answer and the
+    terms its reason rests on (`decision_terms`; NaN where the expert gave none)."""
+    terms = terms or {}
     return {"image": obs["image"], "speed": float(obs["speed"]),
             "target_points": np.asarray(obs["target_points"], np.float32),
             "route": clean["route"], "speed_wps": clean["speed_wps"], "text": clean["text"],
-            "perturbed": perturbed, "frame": int(obs["frame"])}
+            "perturbed": perturbed, "frame": int(obs["frame"]),
+            "terms": np.array([terms.get(k, np.nan) for k in TERMS], np.float32)}
 
 
 class PerturbedExpert:
@@ -76,7 +81,7 @@ class PerturbedExpert:
             self._left = int(self.rng.integers(n.min_steps, n.max_steps + 1))
             self._lateral = float(self.rng.uniform(-n.lateral_m, n.lateral_m))
             self._speed = float(1.0 + self.rng.uniform(-n.speed_frac, n.speed_frac))
-        self.rows.append(label_row(obs, clean, perturbed=self._left > 0))
+        self.rows.append(label_row(obs, clean, perturbed=self._left > 0, terms=getattr(self.expert, "terms", None)))
         if self._left == 0:
             return clean
         self._left -= 1
@@ -104,7 +109,8 @@ class ModelDriven:
     def infer(self, obs: dict) -> dict:
         from bluevla.models.types import Frame
 
-        self.rows.append(label_row(obs, self.expert.infer(obs), perturbed=False))
+        clean = self.expert.infer(obs)
+        self.rows.append(label_row(obs, clean, perturbed=False, terms=getattr(self.expert, "terms", None)))
         d = self.policy.infer(Frame(obs["image"], float(obs["speed"]), np.asarray(obs["target_points"], np.float32),
                                     mode="direct"))
         return {"route": d.route, "speed_wps": d.speed_wps, "text": "", "gate_prob": d.gate_prob,
@@ -249,7 +255,8 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
         speed_wps=np.stack([r["speed_wps"] for r in rows]).astype(np.float32),
         text=np.array([r["text"] for r in rows], dtype="<U96"),
         perturbed=np.array([r["perturbed"] for r in rows]), frame=np.array([r["frame"] for r in rows], np.int32),
-        scenario=np.array(scenario), seed=np.array(seed), status=np.array(out.result.status),
+        terms=np.stack([r["terms"] for r in rows]), scenario=np.array(scenario), seed=np.array(seed),
+        status=np.array(out.result.status),
         camera_view=np.array(camera_view))
     return {"scenario": scenario, "seed": seed, "frames": len(rows), "status": out.result.status,
             "perturbed": int(sum(r["perturbed"] for r in rows)), "shard": path.name}
@@ -309,6 +316,8 @@ def load_shards(data_dir: str | Path | list[str | Path], camera_view: str | None
             n = len(z["speed"])
             for key in ("images", "speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
                 arrays.setdefault(key, []).append(z[key])
+            terms = z["terms"] if "terms" in z.files else np.full((n, len(TERMS)), np.nan, np.float32)
+            arrays.setdefault("terms", []).append(terms)
             arrays.setdefault("scenario", []).append(np.full(n, str(z["scenario"]), dtype="<U16"))
             arrays.setdefault("seed", []).append(np.full(n, int(z["seed"]), dtype=np.int32))
     if not arrays:
