@@ -35,6 +35,8 @@ class Sample:
     text_ids: torch.Tensor  # (L,) int64 commentary ids, EOS last
     route: torch.Tensor  # (20, 2) ego frame metres
     speed_wps: torch.Tensor  # (10, 2) ego frame metres
+    text_weights: torch.Tensor | None = None  # (L,) cross-entropy weight per commentary token (None: all 1)
+    aux: torch.Tensor | None = None  # (5,) drive_train.aux_targets, NaN where one does not apply (None: no terms)
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,7 @@ class Losses:
     language_l1: float  # the same after the teacher-forced commentary
     text_ce: float  # commentary cross-entropy, nats per token
     text_accuracy: float  # teacher-forced next-token accuracy on the commentary
+    aux: float | None = None  # the auxiliary loss (unweighted), when an aux head was given
 
 
 def layout(t: int, n_q: int, n_text: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -101,9 +104,22 @@ def commentary_logits(model, hidden: torch.Tensor, t: int, n_text: int) -> torch
     return model.logits(torch.cat([hidden[t - 1:t], hidden[t + n_q:t + n_q + n_text - 1]]))
 
 
-def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0) -> Losses:
+def aux_loss(head: torch.nn.Module, last: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """The auxiliary loss of `head` on the last prompt positions' hidden states `last` (B, d) against `targets`
+    (B, 5; drive_train.aux_targets, NaN: not applicable): binary cross-entropy on the first output (a car
+    present), L1 on the others where they apply."""
+    out = head(last.float())
+    present = F.binary_cross_entropy_with_logits(out[:, 0], targets[:, 0])
+    known = torch.isfinite(targets[:, 1:])
+    l1 = (out[:, 1:] - torch.nan_to_num(targets[:, 1:])).abs()[known]
+    return present + (l1.mean() if l1.numel() else out.sum() * 0.0)
+
+
+def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0,
+           aux_head: torch.nn.Module | None = None, aux_weight: float = 0.0) -> Losses:
     """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens. `path_weight`
-    scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs)."""
+    scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs).
+    `aux_head`: plus `aux_weight` x `aux_loss` on the rows that have auxiliary targets."""
     _, hidden, sizes = packed_forward(model, samples)
     n_q = model.cfg.num_queries
     l1_direct, l1_lang, l1_routes, logits_all, targets_all = [], [], [], [], []
@@ -120,7 +136,18 @@ def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: 
     ce = F.cross_entropy(logits.float(), targets)
     direct, language = torch.stack(l1_direct).mean(), torch.stack(l1_lang).mean()
     accuracy = float((logits.argmax(-1) == targets).float().mean())
-    total = direct + language + text_weight * ce
+    text_term = ce
+    if any(s.text_weights is not None for s in samples):  # weighted per token; the reported ce stays unweighted
+        weights = torch.cat([s.text_weights if s.text_weights is not None else torch.ones(len(s.text_ids))
+                             for s in samples])
+        text_term = (weights * F.cross_entropy(logits.float(), targets, reduction="none")).mean()
+    total = direct + language + text_weight * text_term
     if path_weight != 1.0:  # kept out otherwise, so the default total is the same floats as before the option
         total = total + (path_weight - 1.0) * 2 * torch.stack(l1_routes).mean()  # both modes' route L1s
-    return Losses(total, direct.item(), language.item(), ce.item(), accuracy)
+    aux = None
+    rows = [i for i, s in enumerate(samples) if s.aux is not None]
+    if aux_head is not None and rows:
+        last = torch.stack([hidden[i, sizes[i][0] - 1] for i in rows])
+        aux_term = aux_loss(aux_head, last, torch.stack([samples[i].aux for i in rows]))
+        total, aux = total + aux_weight * aux_term, aux_term.item()
+    return Losses(total, direct.item(), language.item(), ce.item(), accuracy, aux)

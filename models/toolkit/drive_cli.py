@@ -119,6 +119,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--text-speed-from-prompt", dest="text_speed_from_prompt", action="store_true",
                    help="with --prompt-speed-noise: the training commentary states the prompt's (noisy) speed, "
                         "not the true one (drive_train.TrainConfig.text_speed_from_prompt) [the true speed]")
+    t.add_argument("--reason-weight", dest="reason_weight", type=float, default=1.0, metavar="W",
+                   help="cross-entropy weight of the commentary's first word and reason (car / bend / gap) against "
+                        "its other tokens (drive_train.TrainConfig.reason_weight) [1]")
+    t.add_argument("--aux-weight", dest="aux_weight", type=float, default=0.0, metavar="W",
+                   help="weight of a training-only loss that makes the prompt's last position state what the "
+                        "expert's reason rests on (drive_train.TrainConfig.aux_weight; shards with the expert's "
+                        "terms) [0: off]")
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -191,7 +198,8 @@ def _train(args: argparse.Namespace) -> int:
                     warmup_steps=args.warmup, bucket_power=args.bucket_power, ema_decay=args.ema,
                     prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel,
                     path_weight=args.path_weight, text_weight=args.text_weight,
-                    text_speed_from_prompt=args.text_speed_from_prompt)
+                    text_speed_from_prompt=args.text_speed_from_prompt, reason_weight=args.reason_weight,
+                    aux_weight=args.aux_weight)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)

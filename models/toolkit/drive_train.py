@@ -69,6 +69,18 @@ class TrainConfig:
     # did not teach the copy in 600 or 1000 steps: docs/drive_model.md). True: the training text states the speed
     # the prompt states, rounded as the expert rounds (the expert's own text where the prompt is exact).
     text_speed_from_prompt: bool = False
+    # Cross-entropy weight of the commentary tokens that say what the ego does and why: the first word (Keeping /
+    # Slowing / Waiting) and the reason after "for the" (car / bend / gap). Unweighted, the numbers (speeds,
+    # distances) hold 77 % of the commentary's cross-entropy and the reason 22 %, while a wrong reason costs the
+    # free-running text most of its token accuracy (reports/drive_eval_text.json: 92 % vs 31 %). Others weigh 1.
+    reason_weight: float = 1.0
+    # Weight of an auxiliary loss that makes the last prompt position (where the commentary's first token is read
+    # from) state what the expert's reason rests on (`aux_targets`: the nearest car's presence, gap and speed
+    # against the ego's, how much a bend cuts the free speed, the IDM's interaction against its free-road term),
+    # from a small head used in training only (the shipped weights do not change shape). Probes of the shipped
+    # weights found none of it in their states (docs/drive_model.md). 0: off; rows of shards collected before the
+    # terms were recorded have none and are skipped.
+    aux_weight: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -86,16 +98,17 @@ class Dataset:
     text: np.ndarray  # (n,) str
     scenario: np.ndarray  # (n,) str
     seed: np.ndarray  # (n,)
+    terms: np.ndarray | None = None  # (n, len(TERMS)) the expert's decision terms (NaN: not recorded)
 
     def __len__(self) -> int:
         return len(self.speed)
 
     def subset(self, keep: np.ndarray) -> Dataset:
-        return Dataset(**{k: v[keep] for k, v in self.__dict__.items()})
+        return Dataset(**{k: (v[keep] if v is not None else None) for k, v in self.__dict__.items()})
 
 
 def make_dataset(arrays: dict[str, np.ndarray]) -> Dataset:
-    data = Dataset(**{k: arrays[k] for k in Dataset.__dataclass_fields__})
+    data = Dataset(**{k: arrays.get(k) for k in Dataset.__dataclass_fields__})
     stuck = (data.speed < STUCK_SPEED_M_S) & (np.char.find(data.text.astype(str), "bend") >= 0)
     return data.subset(~stuck)
 
@@ -109,10 +122,11 @@ class SampleMaker:
     """Dataset rows → tokenised `Sample`s, exactly as the policy would build the prompt for that frame."""
 
     def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
-                 seed: int = 0, text_speed_from_prompt: bool = False):
+                 seed: int = 0, text_speed_from_prompt: bool = False, reason_weight: float = 1.0):
         self.model, self.cfg = model, model.cfg
         self.prompts = PromptBuilder(model.tokenizer)
-        self._text_cache: dict[str, torch.Tensor] = {}
+        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor | None]] = {}
+        self.reason_weight = reason_weight  # `TrainConfig.reason_weight`
         # `TrainConfig.prompt_speed_noise` and `_rel`; both 0 build the policy's exact prompts
         self.speed_noise, self.speed_noise_rel = speed_noise, speed_noise_rel
         self.text_speed_from_prompt = text_speed_from_prompt  # `TrainConfig.text_speed_from_prompt`
@@ -130,11 +144,27 @@ class SampleMaker:
         return max(0.0, speed + float(self._rng.normal(0.0, std)))
 
     def text_ids(self, text: str) -> torch.Tensor:
-        ids = self._text_cache.get(text)
-        if ids is None:
-            ids = self.model.tokenizer.encode(text + EOS, add_special_tokens=False).ids
-            ids = self._text_cache[text] = torch.tensor(ids, dtype=torch.long)
-        return ids
+        return self._text(text)[0]
+
+    def text_weights(self, text: str) -> torch.Tensor | None:
+        """(L,) cross-entropy weights of `text`'s tokens (`reason_weight` on the first word and the reason), or
+        None when every token weighs 1."""
+        return self._text(text)[1]
+
+    def _text(self, text: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        cached = self._text_cache.get(text)
+        if cached is None:
+            from bluevla.models.toolkit.drive_eval import token_kind
+
+            tok = self.model.tokenizer
+            ids = tok.encode(text + EOS, add_special_tokens=False).ids
+            weights = None
+            if self.reason_weight != 1.0:
+                pieces = [tok.decode([i]) for i in ids]
+                weights = torch.tensor([self.reason_weight if token_kind(pieces, j) in ("first", "reason") else 1.0
+                                        for j in range(len(ids))])
+            cached = self._text_cache[text] = (torch.tensor(ids, dtype=torch.long), weights)
+        return cached
 
     def spoken(self, text: str, prompt_speed: float) -> str:
         """The commentary to train on: the expert's, with its speed ("at N m/s") restated as the prompt's speed
@@ -148,14 +178,47 @@ class SampleMaker:
         tiles = preprocess(data.images[i], tile=cfg.vision.image_size, max_tiles=cfg.tile_grid[0] * cfg.tile_grid[1],
                            crop_bottom_fraction=cfg.crop_bottom_fraction, jpeg_quality=cfg.jpeg_quality)
         speed = self.prompt_speed(float(data.speed[i]))
+        text = self.spoken(str(data.text[i]), speed)
         return Sample(
             pixels=torch.from_numpy(tiles.pixels),
             prompt_ids=self.prompts.ids(speed, len(tiles.pixels) * cfg.tokens_per_tile),
             target_points=torch.from_numpy(np.asarray(data.target_points[i], np.float32)),
-            text_ids=self.text_ids(self.spoken(str(data.text[i]), speed)),
+            text_ids=self.text_ids(text),
             route=torch.from_numpy(np.asarray(data.route[i], np.float32)),
             speed_wps=torch.from_numpy(np.asarray(data.speed_wps[i], np.float32)),
+            text_weights=self.text_weights(text),
+            aux=aux_targets(data.terms[i], float(data.speed[i])) if data.terms is not None else None,
         )
+
+
+AUX_PRESENT_M = 60.0  # a car this close along the route (the expert's look-ahead) counts as present
+AUX_OUTPUTS = 5  # present (logit), gap, speed difference, bend cut, interaction - free
+
+
+def aux_targets(terms: np.ndarray, speed: float) -> torch.Tensor | None:
+    """(AUX_OUTPUTS,) targets from one row's `decision_terms` (clients/sim/expert.TERMS order) and the ego's true
+    speed, NaN where a target does not apply (gap and speed difference without a car): whether a car is within
+    AUX_PRESENT_M, its gap / 20 m, its speed minus the ego's / 5 m/s, (cruise - v0) / 5 m/s (how much a bend cuts
+    the free speed), and interaction - free clipped to ±2. None for a row whose terms were not recorded."""
+    from bluevla.clients.sim.expert import TERMS
+
+    t = dict(zip(TERMS, np.asarray(terms, np.float64)))
+    if not np.isfinite(t["v0"]):
+        return None
+    present = bool(np.isfinite(t["gap_m"]) and t["gap_m"] < AUX_PRESENT_M)
+    gap = t["gap_m"] / 20.0 if present else np.nan
+    dv = (t["obstacle_speed"] - speed) / 5.0 if present else np.nan
+    bend = float(np.clip(t["cruise"] - t["v0"], 0.0, 20.0)) / 5.0
+    rule = float(np.clip(t["interaction"] - t["free"], -2.0, 2.0))
+    return torch.tensor([float(present), gap, dv, bend, rule], dtype=torch.float32)
+
+
+def aux_head(hidden_size: int, seed: int) -> torch.nn.Module:
+    """The training-only head that reads `aux_targets` from the last prompt position's hidden state."""
+    with torch.random.fork_rng():  # its own draws: the global stream (and so the rest of training) stays as it was
+        torch.manual_seed(seed + 17)
+        return torch.nn.Sequential(torch.nn.Linear(hidden_size, 128), torch.nn.GELU(),
+                                   torch.nn.Linear(128, AUX_OUTPUTS))
 
 
 def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
@@ -178,7 +241,8 @@ def lr_at(step: int, c: TrainConfig) -> float:
 
 def _row(step: int, loss: Losses, lr: float, started: float) -> dict[str, Any]:
     return {"step": step, "loss": float(loss.total.detach()), "direct_l1": loss.direct_l1,
-            "language_l1": loss.language_l1, "text_ce": loss.text_ce, "text_accuracy": loss.text_accuracy, "lr": lr,
+            "language_l1": loss.language_l1, "text_ce": loss.text_ce, "text_accuracy": loss.text_accuracy,
+            **({"aux": loss.aux} if loss.aux is not None else {}), "lr": lr,
             "elapsed_s": round(time.perf_counter() - started, 1)}
 
 
@@ -260,13 +324,17 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed,
-                       text_speed_from_prompt=c.text_speed_from_prompt)
+                       text_speed_from_prompt=c.text_speed_from_prompt, reason_weight=c.reason_weight)
     # validation sees the prompts the policy builds
     exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=c.lr, betas=(0.9, 0.95))
+    head = aux_head(model.cfg.language.hidden_size, c.seed) if c.aux_weight > 0 else None
+    groups = [{"params": decay, "weight_decay": c.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if head is not None:
+        groups.append({"params": list(head.parameters()), "weight_decay": c.weight_decay})
+    opt = torch.optim.AdamW(groups, lr=c.lr, betas=(0.9, 0.95))
+    clipped = [p for g in groups for p in g["params"]]
     order = batch_order(data, c)
     params = [p.detach() for p in model.parameters()]  # views of the trained weights, for the average
     ema = [p.clone() for p in params] if c.ema_decay > 0 else None
@@ -283,10 +351,10 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             batch = order[step * c.batch_size:(step + 1) * c.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight,
-                              path_weight=c.path_weight)
+                              path_weight=c.path_weight, aux_head=head, aux_weight=c.aux_weight)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
+            torch.nn.utils.clip_grad_norm_(clipped, c.grad_clip)
             opt.step()
             if ema is not None:
                 decay = min(c.ema_decay, (1 + step) / (10 + step))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from bluevla.clients.sim.expert import ExpertConfig
+from bluevla.clients.sim.expert import TERMS, ExpertConfig
 from bluevla.models.backbone import build_backbone, load_backbone_dir
 from bluevla.models.config import DRIVE, LanguageConfig, VisionConfig
 from bluevla.models.default_gate import _NoGate
@@ -18,7 +18,7 @@ from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.prompt import PromptBuilder
 from bluevla.models.tokenizer import EOS
-from bluevla.models.toolkit.drive_batch import layout, losses, packed_forward
+from bluevla.models.toolkit.drive_batch import aux_loss, layout, losses, packed_forward
 from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
 from bluevla.models.toolkit.drive_eval import _by_scenario, teacher_forced_by_kind, template, token_accuracy, token_kind
 from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Finetune, Recipe, _collected, reproduce
@@ -28,6 +28,8 @@ from bluevla.models.toolkit.drive_train import (
     SampleMaker,
     TrainConfig,
     action_buckets,
+    aux_head,
+    aux_targets,
     batch_order,
     cpu_has_native_bf16,
     make_dataset,
@@ -131,6 +133,83 @@ def test_the_commentary_can_state_the_speed_the_noisy_prompt_states():
     assert all(torch.equal(exact(data, i).text_ids, SampleMaker(model)(data, i).text_ids) for i in range(len(data)))
 
 
+def test_reason_weight_weighs_the_first_word_and_the_reason_in_the_text_loss_only():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(4)
+    plain = [SampleMaker(model)(data, i) for i in range(4)]
+    heavy = [SampleMaker(model, reason_weight=4.0)(data, i) for i in range(4)]
+    tok = model.tokenizer
+    for s in heavy:
+        pieces = [tok.decode([i]) for i in s.text_ids.tolist()]
+        kinds = [token_kind(pieces, j) for j in range(len(pieces))]
+        assert s.text_weights.tolist() == [4.0 if k in ("first", "reason") else 1.0 for k in kinds]
+    assert any(k == "reason" for s in heavy for k in
+               [token_kind([tok.decode([i]) for i in s.text_ids.tolist()], j) for j in range(len(s.text_ids))])
+    with torch.no_grad():
+        a, b = losses(model, plain), losses(model, heavy)
+        _, hidden, sizes = packed_forward(model, heavy)
+    assert (a.direct_l1, a.language_l1, a.text_ce) == (b.direct_l1, b.language_l1, b.text_ce)  # reported unweighted
+    ce, w = [], []
+    for h, s, (t, n_text) in zip(hidden, heavy, sizes):  # the weighted mean, recomputed per token
+        from bluevla.models.toolkit.drive_batch import commentary_logits
+        ce += torch.nn.functional.cross_entropy(commentary_logits(model, h, t, n_text), s.text_ids,
+                                                reduction="none").tolist()
+        w += s.text_weights.tolist()
+    weighted = float(np.mean(np.multiply(ce, w)))
+    assert float(b.total) == pytest.approx(b.direct_l1 + b.language_l1 + weighted, rel=1e-5)
+    assert weighted > a.text_ce
+
+
+def test_aux_targets_read_what_the_experts_reason_rests_on():
+    def terms(**kw):
+        base = {"gap_m": np.nan, "obstacle_speed": np.nan, "curve_m": 5.0, "curve_limit": 9.0, "v0": 20.0,
+                "cruise": 25.0, "interaction": 1.5, "free": 0.2}
+        return np.array([{**base, **kw}[k] for k in TERMS], np.float32)
+
+    car = aux_targets(terms(gap_m=15.0, obstacle_speed=8.0), speed=12.0)
+    np.testing.assert_allclose(car.numpy(), [1.0, 0.75, -0.8, 1.0, 1.3], rtol=1e-6)
+    for far in (terms(), terms(gap_m=75.0, obstacle_speed=8.0)):  # no car, or beyond the look-ahead
+        none = aux_targets(far, speed=12.0).numpy()
+        assert none[0] == 0.0 and np.isnan(none[1:3]).all() and np.isfinite(none[3:]).all()
+    assert aux_targets(np.full(len(TERMS), np.nan, np.float32), speed=12.0) is None  # not recorded
+
+
+def toy_terms(data: Dataset) -> np.ndarray:
+    """Decision terms that match the toy frames: a car 10 m ahead at the ego's speed where the block is drawn, none
+    elsewhere."""
+    blocked = np.array([t.startswith("Slowing") for t in data.text])
+    out = np.full((len(data), len(TERMS)), np.nan, np.float32)
+    col = {k: i for i, k in enumerate(TERMS)}
+    out[blocked, col["gap_m"]], out[blocked, col["obstacle_speed"]] = 10.0, data.speed[blocked]
+    out[:, col["v0"]], out[:, col["cruise"]], out[:, col["free"]] = 20.0, 20.0, 0.0
+    out[:, col["interaction"]] = blocked.astype(np.float32)
+    return out
+
+
+def test_the_aux_loss_joins_the_total_only_when_asked_and_falls_in_training(tmp_path):
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(6)
+    data.terms = toy_terms(data)
+    samples = [SampleMaker(model)(data, i) for i in range(6)]
+    head = aux_head(SMALL.language.hidden_size, seed=0)
+    with torch.no_grad():
+        plain, with_aux = losses(model, samples), losses(model, samples, aux_head=head, aux_weight=0.5)
+        hidden, sizes = packed_forward(model, samples)[1:]
+        last = torch.stack([h[t - 1] for h, (t, _) in zip(hidden, sizes)])
+        expected = float(aux_loss(head, last, torch.stack([s.aux for s in samples])))
+    assert plain.aux is None and with_aux.aux == pytest.approx(expected, rel=1e-5)
+    assert float(with_aux.total - plain.total) == pytest.approx(0.5 * expected, rel=1e-4)
+    data = toy_dataset()
+    data.terms = toy_terms(data)
+    config = TrainConfig(steps=25, batch_size=8, lr=3e-3, warmup_steps=3, seed=0, bf16_autocast=False,
+                         balance_scenarios=False, aux_weight=1.0, log_every=1)
+    train(SMALL, data, config, progress=False, log_path=tmp_path / "log.jsonl")
+    aux = [json.loads(line)["aux"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert len(aux) == 25 and np.mean(aux[-5:]) < 0.85 * aux[0]
+
+
 def test_path_weight_scales_the_route_l1_in_the_total_only():
     torch.manual_seed(0)
     model = build_backbone(SMALL)
@@ -171,6 +250,14 @@ def test_shards_load_back_without_pickle_and_stuck_frames_are_dropped(tmp_path):
                         frame=np.arange(6), scenario=np.array("highway"), seed=np.array(3))
     loaded = make_dataset(load_shards(tmp_path))
     assert len(loaded) == 5 and set(loaded.scenario) == {"highway"} and set(loaded.seed) == {3}
+    assert loaded.terms.shape == (5, len(TERMS)) and np.isnan(loaded.terms).all()  # an older shard
+    terms = np.arange(6 * len(TERMS), dtype=np.float32).reshape(6, len(TERMS))
+    np.savez_compressed(tmp_path / "toy_s001.npz", images=data.images, speed=data.speed,
+                        target_points=data.target_points, route=data.route, speed_wps=data.speed_wps,
+                        text=data.text, perturbed=np.zeros(6, bool),
+                        frame=np.arange(6), scenario=np.array("merge"), seed=np.array(4), terms=terms)
+    both = make_dataset(load_shards(tmp_path))
+    np.testing.assert_array_equal(both.terms[both.seed == 4], terms)
 
 
 def test_balanced_batches_draw_each_scenario_equally_often():
@@ -343,6 +430,12 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
     with np.load(work / "data" / "highway_s000.npz", allow_pickle=False) as shard:
         assert shard["images"].shape[1:] == (*SMALL.camera_size, 3) and len(shard["text"]) > 20
+        terms = dict(zip(TERMS, shard["terms"].T))  # the expert's decision terms, one row per decision
+        assert shard["terms"].shape == (len(shard["text"]), len(TERMS)) and np.isfinite(terms["v0"]).all()
+        named = np.char.find(shard["text"].astype(str), "car ahead") >= 0  # a named car has its gap recorded
+        assert np.isfinite(terms["gap_m"][named]).all()
+        spoken = [int(str(t).split(", ")[1].split(" m")[0]) for t in shard["text"][named]]
+        assert np.array_equal(np.round(terms["gap_m"][named]).astype(int), spoken)
         assert all(str(t).startswith(("Keeping the lane at", "Slowing down for the", "Waiting for a gap"))
                    for t in shard["text"])
     assert (out / "model.safetensors").is_file() and (out / "default_gate.onnx").is_file()
