@@ -18,7 +18,9 @@ e.g. `drive WORK/data WORK/val` (the recipe's shards, `bluevla train-backbone co
 3. Probes: a small classifier (one hidden layer of 64-128, fit on TRAIN_SHARDS frames, scored on VAL_SHARDS) from
    four inputs to the expert's reason: the prompt's state (speed, target points, scenario); that plus the expert's
    own action (route and speed waypoints: what it does); that plus the model's direct action instead; and the
-   model's prefill hidden state (where its first commentary token is read from).
+   model's prefill hidden state (where its first commentary token is read from). And whether the model's state
+   holds the gap to the nearest car at all: a regressor from its prefill hidden state and from its image tokens,
+   scored against the expert's recorded gap (shards collected with the expert's terms, since 2026-12-24).
 """
 
 from __future__ import annotations
@@ -32,12 +34,12 @@ import torch
 from measure_camera_view import view_ahead  # reports/: the frame's reach ahead along the ego's heading
 
 from bluevla.clients.sim.episode import run_episode
-from bluevla.clients.sim.expert import Expert
+from bluevla.clients.sim.expert import TERMS, Expert
 from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
 from bluevla.models import load_policy
 from bluevla.models.toolkit.drive_data import SCENARIO_IDS, NoiseConfig, PerturbedExpert, load_shards
 from bluevla.models.toolkit.drive_ship import SHIPPED_LABELS
-from bluevla.models.toolkit.drive_train import make_dataset
+from bluevla.models.toolkit.drive_train import AUX_PRESENT_M, SampleMaker, make_dataset
 from bluevla.models.types import Frame
 
 PROBE_TRAIN_FRAMES = 6000
@@ -172,7 +174,8 @@ def features(policy, data, idx) -> dict[str, np.ndarray]:
     return {"hidden": np.array(hidden), "model_action": np.concatenate([np.array(route), np.array(wps)], 1),
             "expert_action": np.concatenate([data.route[idx].reshape(n, -1), data.speed_wps[idx].reshape(n, -1)], 1),
             "prompt": np.concatenate([data.speed[idx, None], data.target_points[idx].reshape(n, -1)], 1),
-            "reason": np.array([reason(str(t)) for t in data.text[idx]]), "scenario": data.scenario[idx]}
+            "reason": np.array([reason(str(t)) for t in data.text[idx]]), "scenario": data.scenario[idx],
+            "rows": np.asarray(idx)}
 
 
 def probe(x_train, y_train, x_val, y_val, hidden: int) -> float:
@@ -220,7 +223,58 @@ def probes(policy, train_dir: str, val_dir: str) -> dict:
            "majority": float(max(np.mean(yv == k) for k in range(len(classes))))}
     for name, make in inputs.items():
         out[name] = probe(make(ft), yt, make(fv), yv, 128 if "hidden" in name else 64)
+    out["gap"] = gap_probes(policy, train, val, ft, fv)
     return out
+
+
+def gap_probes(policy, train, val, ft: dict, fv: dict) -> dict:
+    """Does the model's state hold the gap to the nearest car on the route (the shards' expert terms)? A small
+    regressor (L1) from the prefill hidden state, and from the image tokens entering the LLM (each token's 32
+    principal components), fit on TRAIN frames with a car within AUX_PRESENT_M, scored on VAL's: mean error
+    against the median's, and the share within 5 m."""
+    col = TERMS.index("gap_m")
+    gap_t, gap_v = train.terms[ft["rows"], col], val.terms[fv["rows"], col]
+    if np.isnan(gap_t).all() or np.isnan(gap_v).all():
+        return {"skipped": "shards collected before the expert's terms were recorded (2026-12-24)"}
+    near_t, near_v = gap_t < AUX_PRESENT_M, gap_v < AUX_PRESENT_M  # NaN (no car) compares False
+    model = policy.model
+    make = SampleMaker(model)  # the serving preprocessing
+
+    @torch.no_grad()
+    def image_tokens(data, rows):
+        return torch.stack([model.image_features(make(data, int(i)).pixels.to(model.dtype)).float()
+                            for i in rows])  # (n, n_img, d)
+
+    it, iv = image_tokens(train, ft["rows"][near_t]), image_tokens(val, fv["rows"][near_v])
+    mean = it.reshape(-1, it.shape[-1]).mean(0)
+    _, _, pcs = torch.pca_lowrank(it.reshape(-1, it.shape[-1]) - mean, q=32, center=False)
+    inputs = {"the model's prefill hidden state": (ft["hidden"][near_t], fv["hidden"][near_v]),
+              "the image tokens (32 components each)": (((it - mean) @ pcs).reshape(len(it), -1).numpy(),
+                                                        ((iv - mean) @ pcs).reshape(len(iv), -1).numpy())}
+    truth = gap_v[near_v]
+    out = {"train_frames": int(near_t.sum()), "val_frames": int(near_v.sum()),
+           "median_mae_m": float(np.abs(truth - np.median(gap_t[near_t])).mean())}
+    for name, (xt, xv) in inputs.items():
+        err = np.abs(regress(xt, gap_t[near_t], xv) - truth)
+        out[name] = {"mae_m": float(err.mean()), "within_5_m": float((err < 5.0).mean())}
+    return out
+
+
+def regress(x_train, y_train, x_val, hidden: int = 128, epochs: int = 400) -> np.ndarray:
+    """A one-hidden-layer regressor fit with L1 on (x_train, y_train) (standardised inputs): its values for x_val."""
+    mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
+    xt = torch.tensor((x_train - mu) / sd, dtype=torch.float32)
+    xv = torch.tensor((x_val - mu) / sd, dtype=torch.float32)
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(xt.shape[1], hidden), torch.nn.GELU(), torch.nn.Linear(hidden, 1))
+    opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-2)
+    yt = torch.tensor(y_train, dtype=torch.float32)
+    for _ in range(epochs):
+        opt.zero_grad()
+        torch.nn.functional.l1_loss(net(xt).squeeze(1), yt).backward()
+        opt.step()
+    with torch.no_grad():
+        return net(xv).squeeze(1).numpy()
 
 
 def main() -> None:
