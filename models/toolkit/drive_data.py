@@ -52,6 +52,17 @@ def template(text: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", text.strip())
 
 
+def token_kind(pieces: list[str], j: int) -> str:
+    """What commentary token j (of the decoded `pieces`, EOS included) says: "first", "reason", "speed",
+    "distance" or "other"."""
+    if j == 0:
+        return "first"
+    if any(ch.isdigit() for ch in pieces[j]):
+        rest = "".join(pieces[j:]).lstrip("0123456789 -")
+        return "speed" if rest.startswith("m/s") else "distance"
+    return "reason" if "".join(pieces[:j]).endswith("for the") else "other"
+
+
 def label_row(obs: dict, clean: dict, *, perturbed: bool, terms: dict[str, float] | None = None) -> dict[str, Any]:
     """One recorded decision: what the sim sent (frame, speed, target points), the expert's clean answer and the
     terms its reason rests on (`decision_terms`; NaN where the expert gave none)."""

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bluevla.models.toolkit.drive_data import template
+from bluevla.models.toolkit.drive_data import template, token_kind
 
 
 def token_accuracy(predicted: list[int], expected: list[int]) -> float:
@@ -67,17 +67,6 @@ def commentary_accuracy(backbone: str | Path, data_dir: str | Path, n_frames: in
             "confusions": [{"expert": e, "model": m, "frames": n} for (e, m), n in confusions.most_common(6)],
             "by_scenario": _by_scenario(data.scenario[idx], acc, same),
             "teacher_forced": teacher_forced_by_kind(policy.model, data, idx), "examples": examples}
-
-
-def token_kind(pieces: list[str], j: int) -> str:
-    """What commentary token j (of the decoded `pieces`, EOS included) says: "first", "reason", "speed",
-    "distance" or "other"."""
-    if j == 0:
-        return "first"
-    if any(ch.isdigit() for ch in pieces[j]):
-        rest = "".join(pieces[j:]).lstrip("0123456789 -")
-        return "speed" if rest.startswith("m/s") else "distance"
-    return "reason" if "".join(pieces[:j]).endswith("for the") else "other"
 
 
 @torch.no_grad()

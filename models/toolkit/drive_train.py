@@ -26,6 +26,7 @@ from bluevla.models.preprocess import preprocess
 from bluevla.models.prompt import PromptBuilder
 from bluevla.models.tokenizer import EOS
 from bluevla.models.toolkit.drive_batch import Losses, Sample, losses
+from bluevla.models.toolkit.drive_data import token_kind
 
 SPOKEN_SPEED = re.compile(r"at \d+ m/s\.")  # the ego's speed in the expert's commentary (clients/sim/expert.py)
 STUCK_SPEED_M_S = 1.0  # frames of an expert stopped for a "bend" (its rare blocked routes) teach nothing good
@@ -154,8 +155,6 @@ class SampleMaker:
     def _text(self, text: str) -> tuple[torch.Tensor, torch.Tensor | None]:
         cached = self._text_cache.get(text)
         if cached is None:
-            from bluevla.models.toolkit.drive_eval import token_kind
-
             tok = self.model.tokenizer
             ids = tok.encode(text + EOS, add_special_tokens=False).ids
             weights = None

@@ -19,8 +19,8 @@ from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.prompt import PromptBuilder
 from bluevla.models.tokenizer import EOS
 from bluevla.models.toolkit.drive_batch import aux_loss, layout, losses, packed_forward
-from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards
-from bluevla.models.toolkit.drive_eval import _by_scenario, teacher_forced_by_kind, template, token_accuracy, token_kind
+from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards, token_kind
+from bluevla.models.toolkit.drive_eval import _by_scenario, teacher_forced_by_kind, template, token_accuracy
 from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Finetune, Recipe, _collected, reproduce
 from bluevla.models.toolkit.drive_train import (
     MAX_BUCKET_BOOST,
