@@ -289,10 +289,7 @@ class Expert(_RouteDriver):
             free = 1.0 - (v / v0) ** c.delta
             interaction = 0.0
             if len(gaps):
-                gap = np.maximum(gaps - s, 0.1)  # bumper to bumper, metres
-                wanted = c.min_gap_m + np.maximum(
-                    v * c.time_headway_s + v * (v - speeds) / (2.0 * np.sqrt(c.max_accel * c.comfort_decel)), 0.0)
-                interaction = float(np.max((wanted / gap) ** 2))
+                interaction = idm_interaction(v, gaps - s, speeds, c)
             accel = c.max_accel * (free - interaction)
             if why is None:
                 why = "obstacle" if interaction > max(free, 0.0) and accel < 0.0 else (
@@ -317,11 +314,25 @@ def _lane_width(lane: Any, s: float) -> float:
 def free_speed(route: Route, limit: np.ndarray, station: float, cruise: float, c: ExpertConfig) -> float:
     """m/s allowed at `station`: the cruise speed, and every curve ahead (`limit`, m/s per route point) reachable
     from here at comfortable braking."""
-    ahead = (route.stations >= station) & (route.stations <= station + c.curve_preview_m)
+    ahead, reach = curve_reach(route, limit, station, c)
     if not ahead.any():
         return cruise
-    reach = np.sqrt(limit[ahead] ** 2 + 2.0 * c.comfort_decel * (route.stations[ahead] - station))
     return float(min(cruise, reach.min()))
+
+
+def curve_reach(route: Route, limit: np.ndarray, station: float, c: ExpertConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The route points within the curve preview from `station` (bool mask), and the speed (m/s) at which each one's
+    curve limit is still reachable from here at comfortable braking."""
+    ahead = (route.stations >= station) & (route.stations <= station + c.curve_preview_m)
+    return ahead, np.sqrt(limit[ahead] ** 2 + 2.0 * c.comfort_decel * (route.stations[ahead] - station))
+
+
+def idm_interaction(v: float, gaps: np.ndarray, speeds: np.ndarray, c: ExpertConfig) -> float:
+    """The IDM's interaction term at speed `v` behind obstacles at `gaps` (m, bumper to bumper; at least 0.1 m
+    counted) moving at `speeds`: (wanted gap / gap) ** 2 of the most constraining one."""
+    wanted = c.min_gap_m + np.maximum(
+        v * c.time_headway_s + v * (v - speeds) / (2.0 * np.sqrt(c.max_accel * c.comfort_decel)), 0.0)
+    return float(np.max((wanted / np.maximum(gaps, 0.1)) ** 2))
 
 
 def curve_speed_limit(route: Route, lateral_accel: float) -> np.ndarray:
@@ -347,19 +358,16 @@ def decision_terms(v: float, cruise: float, obstacles: list[Obstacle], route: Ro
     limit (m/s, at most 40); the free-road speed `v0` and the cruise speed; the IDM's interaction and free-road
     terms (the "obstacle" reason: interaction above free-road, and braking)."""
     v0 = max(free_speed(route, limit, station, cruise, c), 0.5)
-    ahead = (route.stations >= station) & (route.stations <= station + c.curve_preview_m)
+    ahead, reach = curve_reach(route, limit, station, c)
     curve_m = curve_limit = float("nan")
     if ahead.any():  # the route point whose curve limit binds now (free_speed's minimum)
-        reach = np.sqrt(limit[ahead] ** 2 + 2.0 * c.comfort_decel * (route.stations[ahead] - station))
         j = int(np.argmin(reach))
         curve_m, curve_limit = float(route.stations[ahead][j] - station), float(min(limit[ahead][j], 40.0))
     gap = speed = float("nan")
     interaction = 0.0
     if obstacles:
-        gaps, speeds = np.array([o.gap_m for o in obstacles]), np.array([o.speed for o in obstacles])
-        wanted = c.min_gap_m + np.maximum(
-            v * c.time_headway_s + v * (v - speeds) / (2 * np.sqrt(c.max_accel * c.comfort_decel)), 0.0)
-        interaction = float(np.max((wanted / np.maximum(gaps, 0.1)) ** 2))
+        interaction = idm_interaction(v, np.array([o.gap_m for o in obstacles]),
+                                      np.array([o.speed for o in obstacles]), c)
         nearest = min(obstacles, key=lambda o: o.gap_m)
         gap, speed = float(nearest.gap_m), float(nearest.speed)
     return {"gap_m": gap, "obstacle_speed": speed, "curve_m": curve_m, "curve_limit": curve_limit, "v0": float(v0),

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bluevla.clients.sim.expert import TERMS
 from bluevla.models.backbone import SimLingoBackbone, build_backbone
 from bluevla.models.config import BackboneConfig
 from bluevla.models.preprocess import preprocess
@@ -199,8 +200,6 @@ def aux_targets(terms: np.ndarray, speed: float) -> torch.Tensor | None:
     speed, NaN where a target does not apply (gap and speed difference without a car): whether a car is within
     AUX_PRESENT_M, its gap / 20 m, its speed minus the ego's / 5 m/s, (cruise - v0) / 5 m/s (how much a bend cuts
     the free speed), and interaction - free clipped to ±2. None for a row whose terms were not recorded."""
-    from bluevla.clients.sim.expert import TERMS
-
     t = dict(zip(TERMS, np.asarray(terms, np.float64)))
     if not np.isfinite(t["v0"]):
         return None
