@@ -19,16 +19,18 @@ import numpy as np
 import torch
 from torch import nn
 
+from bluevla.clients.sim.expert import TERMS
 from bluevla.models.toolkit.drive_data import load_shards
+from bluevla.models.toolkit.drive_train import AUX_PRESENT_M
 
 BATCH = 32
 
 
 def frames(data_dir: str, n_max: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Frames with a car within 60 m (at most n_max, drawn at random), their gaps and scenarios."""
+    """Frames with a car within AUX_PRESENT_M (at most n_max, drawn at random), their gaps and scenarios."""
     a = load_shards(data_dir, "world")
-    gap = a["terms"][:, 0]
-    keep = np.nonzero(np.isfinite(gap) & (gap < 60))[0]
+    gap = a["terms"][:, TERMS.index("gap_m")]
+    keep = np.nonzero(np.isfinite(gap) & (gap < AUX_PRESENT_M))[0]
     if len(keep) > n_max:
         keep = np.sort(np.random.choice(keep, n_max, replace=False))
     return a["images"][keep], gap[keep].astype(np.float32), a["scenario"][keep]
