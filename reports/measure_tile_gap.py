@@ -4,10 +4,10 @@ Usage: python reports/measure_tile_gap.py TRAIN_DIR VAL_DIR reports/tile_gap.jso
 TRAIN_DIR / VAL_DIR: shards with the expert's decision terms, e.g. the recipe's data/ and val/; ~20 min for 600
 steps on 2 cores, ~10 GB of memory for the training shards).
 
-Two small ViTs of the drive preset's vision shape (patch 16, 2 layers x 192, 3 heads, FFN 768) learn to regress
-the gap to the nearest car within 60 m (terms' gap_m) from the frame alone: `per_tile` lets a patch attend only
-inside its own 192x192 tile, as the preset encodes each tile separately (the ego sits in the left tile on
-highway, merge and exit, on the boundary on racetrack); `whole_frame` lets it attend over the 384x192 frame. Same
+Two small ViTs of the drive preset's vision shape (read from the preset: patch 16, 2 layers x 192, 3 heads, FFN 768)
+learn to regress the gap to the nearest car within 60 m (terms' gap_m) from the frame alone: `per_tile` lets a patch
+attend only inside its own 192x192 tile, as the preset encodes each tile separately (the ego sits in the left tile
+on highway, merge and exit, on the boundary on racetrack); `whole_frame` lets it attend over the 384x192 frame. Same
 parameters, data, seed and steps; head: per-token Linear 192 -> 32, flattened, MLP -> gap / 20, L1 loss. Held-out
 mean error per scenario against the training median's. docs/drive_model.md quotes the result.
 """
@@ -20,10 +20,12 @@ import torch
 from torch import nn
 
 from bluevla.clients.sim.expert import TERMS
+from bluevla.models.config import preset
 from bluevla.models.toolkit.drive_data import load_shards
 from bluevla.models.toolkit.drive_train import AUX_PRESENT_M
 
 BATCH = 32
+DRIVE = preset("drive")  # the vision shape and camera size the towers copy
 
 
 def frames(data_dir: str, n_max: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -42,13 +44,16 @@ def to_tensor(x: np.ndarray) -> torch.Tensor:
 
 
 class GapViT(nn.Module):
-    def __init__(self, per_tile: bool, h: int = 192, w: int = 384, p: int = 16, d: int = 192) -> None:
+    def __init__(self, per_tile: bool) -> None:
         super().__init__()
+        v, (h, w) = DRIVE.vision, DRIVE.camera_size
+        p, d = v.patch_size, v.hidden_size
         self.embed = nn.Conv2d(3, d, p, p)
         n, cols = (h // p) * (w // p), w // p
         self.pos = nn.Parameter(torch.randn(1, n, d) * 0.02)
-        self.layers = nn.ModuleList([nn.TransformerEncoderLayer(d, 3, 768, 0.0, activation="gelu", batch_first=True,
-                                                                norm_first=True) for _ in range(2)])
+        self.layers = nn.ModuleList([nn.TransformerEncoderLayer(d, v.num_heads, v.intermediate_size, 0.0,
+                                                                activation="gelu", batch_first=True, norm_first=True)
+                                     for _ in range(v.num_layers)])
         tile = (torch.arange(n) % cols >= cols // 2).long()  # 0: left tile, 1: right tile
         blocked = tile[:, None] != tile[None, :] if per_tile else torch.zeros(n, n, dtype=torch.bool)
         self.register_buffer("mask", blocked)
