@@ -177,36 +177,49 @@ def close_starts(seeds: list[int], max_gap_m: float = 22.0, max_front_speed: flo
 MERGE_RAMP_END_X = 230.0  # merge-v0's acceleration lane ends near x = 230 m; the route ends at x = 365
 
 
-def merge_drives(seeds: list[int], expert: ExpertConfig | None = None, *,
-                 run_seed: int | None = None) -> list[dict[str, Any]]:
-    """The clean expert's drive of merge route `episode = seed` (traffic seed `seed`; with `run_seed`, route
-    `episode = seed` of that evaluation run), through `bluevla sim`'s episode loop without rendering (~2 s a
-    route): decisions taken, the slowest speed past the ramp (x > MERGE_RAMP_END_X) and the outcome."""
+def expert_drives(scenario: str, seeds: list[int], expert: ExpertConfig | None = None, *,
+                  run_seed: int | None = None) -> list[list[dict[str, Any]]]:
+    """The clean expert's drive of `scenario`'s route `episode = seed` (traffic seed `seed`; with `run_seed`,
+    route `episode = seed` of that evaluation run), through `bluevla sim`'s episode loop without rendering (~2 s a
+    route): per route, one row per decision (the ego's x and speed, the expert's commentary) and, in the last row,
+    the route's outcome (`status`)."""
     from bluevla.clients.sim.episode import run_episode
     from bluevla.clients.sim.expert import Expert
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
 
-    sc = get_scenario("merge")
-    env = make_env(sc, env_config(sc, 0, (64, 128), duration_s=1e6))  # merge's config is the same per episode
+    sc = get_scenario(scenario)
     out = []
-    try:
-        for seed in seeds:
-            driver = Expert(expert or ExpertConfig())
-            speeds: list[tuple[float, float]] = []  # (x, speed) per decision
+    for seed in seeds:
+        env = make_env(sc, env_config(sc, seed, (64, 128), duration_s=1e6))
+        driver = Expert(expert or ExpertConfig())
+        rows: list[dict[str, Any]] = []
 
-            def infer(obs: dict, driver: Expert = driver, speeds: list[tuple[float, float]] = speeds) -> dict:
-                ego = driver.env.vehicle
-                speeds.append((float(ego.position[0]), float(ego.speed)))
-                return driver.infer(obs)
+        def infer(obs: dict, driver: Expert = driver, rows: list[dict[str, Any]] = rows) -> dict:
+            ego = driver.env.vehicle
+            reply = driver.infer(obs)
+            rows.append({"x": float(ego.position[0]), "speed": float(ego.speed), "text": reply.get("text")})
+            return reply
 
+        try:
             ran = run_episode(env, sc, seed, seed=seed if run_seed is None else run_seed, mode="direct",
-                              route_id=route_id("merge", seed), infer=infer, camera_hw=(64, 128),
-                              on_start=driver.begin, render=False)  # run_episode resets the env per route
-            past = [v for x, v in speeds if x > MERGE_RAMP_END_X]
-            out.append({"decisions": len(speeds), "status": ran.result.status,
-                        "min_speed_past_ramp": min(past) if past else None})
-    finally:
-        env.close()
+                              route_id=route_id(scenario, seed), infer=infer, camera_hw=(64, 128),
+                              on_start=driver.begin, render=False)
+        finally:
+            env.close()
+        out.append(rows + [{"status": ran.result.status}])
+    return out
+
+
+def merge_drives(seeds: list[int], expert: ExpertConfig | None = None, *,
+                 run_seed: int | None = None) -> list[dict[str, Any]]:
+    """`expert_drives` of merge routes, summed up: decisions taken, the slowest speed past the ramp
+    (x > MERGE_RAMP_END_X) and the outcome."""
+    out = []
+    for drive in expert_drives("merge", seeds, expert, run_seed=run_seed):
+        *rows, end = drive
+        past = [r["speed"] for r in rows if r["x"] > MERGE_RAMP_END_X]
+        out.append({"decisions": len(rows), "status": end["status"],
+                    "min_speed_past_ramp": min(past) if past else None})
     return out
 
 
@@ -315,23 +328,36 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
 def load_shards(data_dir: str | Path | list[str | Path], camera_view: str | None = None) -> dict[str, np.ndarray]:
     """All shards of a folder (or of several, in the order given) concatenated, each folder's sorted by name, so
     the order is fixed; `scenario` per row added. `camera_view`: refuse a shard rendered in another view (a shard
-    from before views were recorded is `world`)."""
+    from before views were recorded is `world`). The images (~220 kB a frame, 12 GB for the fine-tune's 56k) are
+    written once into one array sized by a first pass, so loading peaks at their size, not twice it."""
     dirs = data_dir if isinstance(data_dir, list) else [data_dir]
-    arrays: dict[str, list[np.ndarray]] = {}
-    for path in [p for d in dirs for p in sorted(Path(d).glob("*.npz"))]:
+    paths = [p for d in dirs for p in sorted(Path(d).glob("*.npz"))]
+    if not paths:
+        raise FileNotFoundError(f"{', '.join(map(str, dirs))}: no .npz shards "
+                                "(run `bluevla train-backbone collect` first)")
+    sizes = []
+    for path in paths:  # first pass: views and row counts (reads the small arrays only)
         with np.load(path, allow_pickle=False) as z:
             view = str(z["camera_view"]) if "camera_view" in z.files else "world"
             if camera_view is not None and view != camera_view:
                 raise ValueError(f"{path}: frames rendered in the {view!r} camera view, the backbone expects "
                                  f"{camera_view!r}: collect them again with this backbone")
-            n = len(z["speed"])
-            for key in ("images", "speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
+            sizes.append(len(z["speed"]))
+    images: np.ndarray | None = None
+    arrays: dict[str, list[np.ndarray]] = {}
+    start = 0
+    for path, n in zip(paths, sizes):
+        with np.load(path, allow_pickle=False) as z:
+            shard_images = z["images"]
+            if images is None:
+                images = np.empty((sum(sizes), *shard_images.shape[1:]), shard_images.dtype)
+            images[start:start + n] = shard_images
+            start += n
+            del shard_images
+            for key in ("speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
                 arrays.setdefault(key, []).append(z[key])
             terms = z["terms"] if "terms" in z.files else np.full((n, len(TERMS)), np.nan, np.float32)
             arrays.setdefault("terms", []).append(terms)
             arrays.setdefault("scenario", []).append(np.full(n, str(z["scenario"]), dtype="<U16"))
             arrays.setdefault("seed", []).append(np.full(n, int(z["seed"]), dtype=np.int32))
-    if not arrays:
-        raise FileNotFoundError(f"{', '.join(map(str, dirs))}: no .npz shards "
-                                "(run `bluevla train-backbone collect` first)")
-    return {k: np.concatenate(v) for k, v in arrays.items()}
+    return {"images": images, **{k: np.concatenate(v) for k, v in arrays.items()}}

@@ -110,9 +110,24 @@ class Dataset:
 
 
 def make_dataset(arrays: dict[str, np.ndarray]) -> Dataset:
+    """`load_shards`' arrays without the frames stopped for a bend (STUCK_SPEED_M_S). Consumes `arrays`: the
+    images are compacted in place (a copy of them would double the memory a large training set needs)."""
     data = Dataset(**{k: arrays.get(k) for k in Dataset.__dataclass_fields__})
-    stuck = (data.speed < STUCK_SPEED_M_S) & (np.char.find(data.text.astype(str), "bend") >= 0)
-    return data.subset(~stuck)
+    keep = ~((data.speed < STUCK_SPEED_M_S) & (np.char.find(data.text.astype(str), "bend") >= 0))
+    images = _compact_rows(data.images, keep)
+    data.images = None
+    out = data.subset(keep)
+    out.images = images
+    return out
+
+
+def _compact_rows(a: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The rows of `a` where `keep`, moved to its front in place (in order); returns that prefix (a view)."""
+    kept = np.flatnonzero(keep)
+    for dst in range(0, len(kept), 1024):  # chunks: the temporary is at most 1024 rows
+        src = kept[dst:dst + 1024]
+        a[dst:dst + len(src)] = a[src]
+    return a[:len(kept)]
 
 
 def split(data: Dataset, val_seeds_from: int) -> tuple[Dataset, Dataset]:

@@ -555,3 +555,15 @@ def test_slow_merges_are_the_merge_routes_stuck_behind_a_slower_car():
     # the fine-tune's merge routes are slow_merges' choice: 101 is one, 104 is not
     assert is_slow_merge(stuck) and not is_slow_merge(free)
     assert 101 in MERGE_SLOW_LEADERS and 104 not in MERGE_SLOW_LEADERS and min(MERGE_SLOW_LEADERS) >= 100
+
+
+def test_make_dataset_compacts_the_images_in_place_as_a_selection_would():
+    from bluevla.models.toolkit.drive_train import _compact_rows
+
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (2500, 2, 3, 3), dtype=np.uint8)  # > one 1024-row chunk
+    keep = rng.random(2500) > 0.3
+    keep[:5] = False  # the first rows dropped: every kept row moves
+    expected = images[keep].copy()
+    got = _compact_rows(images, keep)
+    assert np.array_equal(got, expected) and np.shares_memory(got, images)  # no second copy of the frames
