@@ -178,11 +178,11 @@ MERGE_RAMP_END_X = 230.0  # merge-v0's acceleration lane ends near x = 230 m; th
 
 
 def expert_drives(scenario: str, seeds: list[int], expert: ExpertConfig | None = None, *,
-                  run_seed: int | None = None) -> list[list[dict[str, Any]]]:
+                  run_seed: int | None = None) -> list[dict[str, Any]]:
     """The clean expert's drive of `scenario`'s route `episode = seed` (traffic seed `seed`; with `run_seed`,
     route `episode = seed` of that evaluation run), through `bluevla sim`'s episode loop without rendering (~2 s a
-    route): per route, one row per decision (the ego's x and speed, the expert's commentary) and, in the last row,
-    the route's outcome (`status`)."""
+    route): per route, `rows` (one per decision: the ego's x and speed, the expert's commentary) and the outcome
+    (`status`)."""
     from bluevla.clients.sim.episode import run_episode
     from bluevla.clients.sim.expert import Expert
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
@@ -206,7 +206,7 @@ def expert_drives(scenario: str, seeds: list[int], expert: ExpertConfig | None =
                               on_start=driver.begin, render=False)
         finally:
             env.close()
-        out.append(rows + [{"status": ran.result.status}])
+        out.append({"rows": rows, "status": ran.result.status})
     return out
 
 
@@ -216,9 +216,8 @@ def merge_drives(seeds: list[int], expert: ExpertConfig | None = None, *,
     (x > MERGE_RAMP_END_X) and the outcome."""
     out = []
     for drive in expert_drives("merge", seeds, expert, run_seed=run_seed):
-        *rows, end = drive
-        past = [r["speed"] for r in rows if r["x"] > MERGE_RAMP_END_X]
-        out.append({"decisions": len(rows), "status": end["status"],
+        past = [r["speed"] for r in drive["rows"] if r["x"] > MERGE_RAMP_END_X]
+        out.append({"decisions": len(drive["rows"]), "status": drive["status"],
                     "min_speed_past_ramp": min(past) if past else None})
     return out
 
@@ -353,7 +352,6 @@ def load_shards(data_dir: str | Path | list[str | Path], camera_view: str | None
                 images = np.empty((sum(sizes), *shard_images.shape[1:]), shard_images.dtype)
             images[start:start + n] = shard_images
             start += n
-            del shard_images
             for key in ("speed", "target_points", "route", "speed_wps", "text", "perturbed", "frame"):
                 arrays.setdefault(key, []).append(z[key])
             terms = z["terms"] if "terms" in z.files else np.full((n, len(TERMS)), np.nan, np.float32)

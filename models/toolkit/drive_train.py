@@ -123,6 +123,8 @@ def make_dataset(arrays: dict[str, np.ndarray]) -> Dataset:
 
 def _compact_rows(a: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """The rows of `a` where `keep`, moved to its front in place (in order); returns that prefix (a view)."""
+    if keep.all():
+        return a
     kept = np.flatnonzero(keep)
     for dst in range(0, len(kept), 1024):  # chunks: the temporary is at most 1024 rows
         src = kept[dst:dst + 1024]
