@@ -28,8 +28,12 @@ serve: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
+# two workers (pytest-xdist), a test file each at a time: the end-to-end tests wait on their server processes much
+# of the time. The fuzz file runs on its own: schemathesis gives its operations one node id, of which xdist runs one.
+FUZZ_FILE := tests/service/test_fuzz.py
 test: lint
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q --durations=15 -n 2 --dist loadfile --ignore $(FUZZ_FILE)
+	$(BIN)/python -m pytest -q $(FUZZ_FILE)
 
 # unit tests only (models, clients, deploy files): under a minute
 test-fast: $(STAMP)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,17 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         lane = Path(item.fspath).relative_to(REPO / "tests").parts[0]
         if lane in LANES:
             item.add_marker(getattr(pytest.mark, lane))
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        _refuse_shared_node_ids(items)
+
+
+def _refuse_shared_node_ids(items: list[pytest.Item]) -> None:
+    """Under pytest-xdist, tests that share a node id (schemathesis's operations) would run one of them, silently."""
+    counts = Counter(item.nodeid for item in items)
+    shared = sorted(nodeid for nodeid, k in counts.items() if k > 1)
+    if shared:
+        raise pytest.UsageError(f"{shared[0]}: {counts[shared[0]]} tests share this node id and pytest-xdist would "
+                                "run only one of them; run its file without -n (make test does)")
 
 
 @pytest.fixture(scope="session")
