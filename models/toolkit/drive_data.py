@@ -23,6 +23,7 @@ were recorded load with NaN); plus scalars scenario, seed, status.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from dataclasses import asdict, dataclass
@@ -285,6 +286,19 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
             "perturbed": int(sum(r["perturbed"] for r in rows)), "shard": path.name}
 
 
+def weights_sha256(backbone: str | Path) -> str | None:
+    """The sha256 of a backbone directory's model.safetensors (a preset name, or a folder without one: None): what a
+    DAgger collection records of the weights that drove it."""
+    path = Path(backbone) / "model.safetensors"
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,
             workers: int = 1, noise: NoiseConfig | None = None, driver: str | None = None,
             progress: bool = True, camera_view: str = "world", expert: ExpertConfig | None = None) -> dict[str, Any]:
@@ -317,7 +331,7 @@ def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_
                        "completed": sum(r["scenario"] == s and r["status"] == "Completed" for r in rows)}
                    for s in scenarios}
     summary = {"camera_hw": list(camera_hw), "camera_view": camera_view, "seeds": [min(seeds), max(seeds)],
-               "driver": driver or "expert",
+               "driver": driver or "expert", "driver_sha256": weights_sha256(driver) if driver else None,
                "noise": noise_d if driver is None else None, "expert": expert_d,
                "frames": sum(r["frames"] for r in rows), "scenarios": by_scenario, "jobs": rows}
     (out_dir / "collect.json").write_text(json.dumps(summary, indent=2) + "\n")

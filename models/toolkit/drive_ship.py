@@ -20,7 +20,7 @@ import numpy as np
 from bluevla.clients.sim.expert import ExpertConfig
 from bluevla.models.backbone import load_backbone_dir, save_backbone
 from bluevla.models.config import BackboneConfig
-from bluevla.models.toolkit.drive_data import NoiseConfig, collect, load_shards, shard_name
+from bluevla.models.toolkit.drive_data import NoiseConfig, collect, load_shards, shard_name, weights_sha256
 from bluevla.models.toolkit.drive_train import Dataset, TrainConfig, make_dataset, train
 
 GATE_CALIBRATION_FRAMES = 96
@@ -55,6 +55,19 @@ class Finetune:
 
 
 @dataclass(frozen=True)
+class DaggerRound:
+    """A DAgger round after the fine-tune: the weights so far drive `routes` in direct mode, exactly as behind the
+    service, while the expert labels every state they reach (`collect --driver`); a training then goes on from those
+    weights on everything collected before plus these shards (docs/drive_model.md: the exit's lane changes, which
+    the model started beside the car it had to let by)."""
+
+    routes: tuple[tuple[str, tuple[int, ...]], ...] = (("exit", tuple(range(100, 160))),)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(
+        steps=600, batch_size=16, lr=3e-4, warmup_steps=30, seed=0, log_every=25, prompt_speed_noise=4.0,
+        path_weight=3.0))
+
+
+@dataclass(frozen=True)
 class Recipe:
     """How the shipped `drive` weights are made (docs/drive_model.md): expert routes `episode = seed` of each
     scenario for the training and held-out seeds, one training from `train.seed`, then `finetune` from its
@@ -73,6 +86,8 @@ class Recipe:
     # then a fine-tune with more routes of two situations the first training rarely saw (None: the first training
     # only): racetrack starts close behind a slow car, merges stuck behind a slower car past the ramp
     finetune: Finetune | None = field(default_factory=Finetune)
+    # then DAgger rounds, each driven by the weights before it (none: the fine-tune is what ships)
+    dagger: tuple[DaggerRound, ...] = ()
 
 
 SHIPPED_LABELS = ExpertConfig(merging_leaders=False, name_alongside=False)
@@ -142,15 +157,33 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
             continue
         collect(list(scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress,
                 camera_view=cfg.camera_view, expert=recipe.expert)
-    first_out = work_dir / "base" if ft else out_dir
+    n_dagger = len(recipe.dagger)
+    first_out = work_dir / "base" if ft or n_dagger else out_dir
     summary = run_training(cfg, work_dir / "data", work_dir / "val", first_out, recipe.train,
                            log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
+    data, last_out = [work_dir / "data"], first_out
     if ft:
         base = summary
-        data = [work_dir / "data"] + [work_dir / name for name, _, _ in extra]
-        summary = run_training(cfg, data, work_dir / "val", out_dir, ft.train, log_path=work_dir / "finetune_log.jsonl",
-                               progress=progress, init_dir=first_out)
+        data += [work_dir / name for name, _, _ in extra]
+        last_out = work_dir / "finetune" if n_dagger else out_dir
+        summary = run_training(cfg, data, work_dir / "val", last_out, ft.train,
+                               log_path=work_dir / "finetune_log.jsonl", progress=progress, init_dir=first_out)
         summary["base"] = {k: base[k] for k in ("first", "last", "train_minutes", "validation") if k in base}
+    for i, rnd in enumerate(recipe.dagger, 1):
+        before = summary
+        for scenario, seeds in rnd.routes:
+            folder = work_dir / f"dagger{i}_{scenario}"
+            if not _collected(folder, (scenario,), seeds, cfg.camera_size, cfg.camera_view, recipe.expert,
+                              driver=last_out):
+                collect([scenario], list(seeds), folder, cfg.camera_size, workers=workers, driver=str(last_out),
+                        progress=progress, camera_view=cfg.camera_view, expert=recipe.expert)
+            data.append(folder)
+        out = out_dir if i == n_dagger else work_dir / f"dagger{i}"
+        summary = run_training(cfg, data, work_dir / "val", out, rnd.train, log_path=work_dir / f"dagger{i}_log.jsonl",
+                               progress=progress, init_dir=last_out)
+        summary["before"] = {k: before[k] for k in ("init", "last", "train_minutes", "validation") if k in before}
+        summary.update({"base": before["base"]} if "base" in before else {})
+        last_out = out
     summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train),
                          "finetune": dataclasses.asdict(ft) if ft else None}
     (work_dir / "train.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -158,14 +191,20 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
 
 
 def _collected(folder: Path, scenarios: tuple[str, ...], seeds: tuple[int, ...], camera_hw: tuple[int, int],
-               camera_view: str, expert: ExpertConfig = SHIPPED_LABELS) -> bool:
-    """Whether `folder` holds a finished expert collection (collect.json is written last) of exactly these routes,
-    at this camera size and view, labelled by this expert, with the default perturbation noise."""
+               camera_view: str, expert: ExpertConfig = SHIPPED_LABELS, driver: Path | None = None) -> bool:
+    """Whether `folder` holds a finished collection (collect.json is written last) of exactly these routes, at this
+    camera size and view, labelled by this expert: driven by the expert with the default perturbation noise, or by
+    the backbone directory `driver` with the very weights it holds now (DAgger)."""
     path = folder / "collect.json"
     if not path.is_file():
         return False
     done = json.loads(path.read_text())
-    same = (done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
+    if driver is None:
+        drove = done.get("driver") == "expert" and done.get("noise") == dataclasses.asdict(NoiseConfig())
+    else:
+        drove = (done.get("driver") == str(driver)
+                 and done.get("driver_sha256") == weights_sha256(driver))
+    same = (drove
             and done.get("camera_hw") == list(camera_hw) and done.get("camera_view", "world") == camera_view
             and done.get("expert") == dataclasses.asdict(expert))
     return same and all((folder / shard_name(s, seed)).is_file() for s in scenarios for seed in seeds)

@@ -19,9 +19,9 @@ from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.prompt import PromptBuilder
 from bluevla.models.tokenizer import EOS
 from bluevla.models.toolkit.drive_batch import aux_loss, layout, losses, packed_forward
-from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards, token_kind
+from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards, token_kind, weights_sha256
 from bluevla.models.toolkit.drive_eval import _by_scenario, teacher_forced_by_kind, template, token_accuracy
-from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, Finetune, Recipe, _collected, reproduce
+from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, DaggerRound, Finetune, Recipe, _collected, reproduce
 from bluevla.models.toolkit.drive_train import (
     MAX_BUCKET_BOOST,
     Dataset,
@@ -419,15 +419,29 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     pytest.importorskip("highway_env")
     quick = TrainConfig(steps=3, batch_size=4, lr=1e-3, warmup_steps=1, seed=0, log_every=1, bf16_autocast=False)
     recipe = Recipe(scenarios=("highway",), train_seeds=(0,), val_seeds=(90,), train=quick,
-                    finetune=Finetune(routes=(("highway", (1,)),), train=dataclasses.replace(quick, steps=2)))
+                    finetune=Finetune(routes=(("highway", (1,)),), train=dataclasses.replace(quick, steps=2)),
+                    dagger=(DaggerRound(routes=(("highway", (2,)),), train=dataclasses.replace(quick, steps=2)),))
     work, out = tmp_path / "work", tmp_path / "drive"
     summary = reproduce(SMALL, work, out, recipe, progress=False)
     # the fine-tune went on from the first training's weights, on both folders of shards
-    assert summary["init"] == str(work / "base") and (work / "base" / "model.safetensors").is_file()
-    assert summary["data"] == [str(work / "data"), str(work / "extra_highway")]
+    assert summary["before"]["init"] == str(work / "base") and (work / "base" / "model.safetensors").is_file()
+    assert summary["data"][:2] == [str(work / "data"), str(work / "extra_highway")]
     assert (work / "extra_highway" / "highway_s001.npz").is_file()
-    assert summary["base"]["last"]["step"] == 2 and summary["last"]["step"] == 1
+    assert summary["base"]["last"]["step"] == 2 and summary["before"]["last"]["step"] == 1
     assert len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
+    # then the DAgger round: the fine-tuned weights drove its route, and the shipped training went on from them
+    dagger = work / "dagger1_highway"
+    assert summary["init"] == str(work / "finetune") and summary["data"][2:] == [str(dagger)]
+    assert summary["last"]["step"] == 1 and len((work / "dagger1_log.jsonl").read_text().splitlines()) == 2
+    drove = json.loads((dagger / "collect.json").read_text())
+    assert drove["driver"] == str(work / "finetune") and drove["noise"] is None
+    assert drove["driver_sha256"] == weights_sha256(work / "finetune") != weights_sha256(work / "base")
+    with np.load(dagger / "highway_s002.npz", allow_pickle=False) as shard:
+        assert not shard["perturbed"].any() and len(shard["text"]) > 0  # the model drove; the expert labelled
+    hw, view = SMALL.camera_size, SMALL.camera_view
+    assert _collected(dagger, ("highway",), (2,), hw, view, driver=work / "finetune")
+    assert not _collected(dagger, ("highway",), (2,), hw, view, driver=work / "base")  # other weights drove
+    assert not _collected(dagger, ("highway",), (2,), hw, view)  # not the expert's own drive
     with np.load(work / "data" / "highway_s000.npz", allow_pickle=False) as shard:
         assert shard["images"].shape[1:] == (*SMALL.camera_size, 3) and len(shard["text"]) > 20
         terms = dict(zip(TERMS, shard["terms"].T))  # the expert's decision terms, one row per decision
@@ -448,7 +462,6 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert finetune["routes"] == [["highway", [1]]] and finetune["train"]["steps"] == 2
     assert summary["gate"]["frames"] > 0
     # a rerun keeps what is collected (the same routes, camera and noise) and drives again otherwise
-    hw, view = SMALL.camera_size, SMALL.camera_view
     assert _collected(work / "data", recipe.scenarios, recipe.train_seeds, hw, view)
     assert not _collected(work / "data", recipe.scenarios, (0, 1), hw, view)  # seed 1 was never driven
     assert not _collected(work / "val", ("merge",), recipe.val_seeds, hw, view)
