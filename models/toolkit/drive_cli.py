@@ -164,6 +164,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="override the fine-tune's steps (the second training, on the racetrack's close starts too)")
     r.add_argument("--no-finetune", dest="finetune", action="store_false",
                    help="the first training only (the recipe before the fine-tune, 2026-12-22)")
+    r.add_argument("--dagger-exit", dest="dagger_exit", action="store_true",
+                   help="follow the fine-tune with two DAgger rounds on the exit (drive_ship.DAGGER_EXIT_ROUNDS; "
+                        "measured, not shipped: docs/drive_model.md)")
     _view_option(r)
     _expert_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
@@ -214,10 +217,10 @@ def _print_summary(summary: dict) -> int:
 
 def _recipe(args: argparse.Namespace):
     """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets, EMA,
-    learning rate, warm-up, prompt-speed noise, the labelling expert; the fine-tune's steps, or none)."""
+    learning rate, warm-up, prompt-speed noise, the labelling expert; the fine-tune's steps, or none; DAgger rounds)."""
     import dataclasses
 
-    from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
+    from bluevla.models.toolkit.drive_ship import DAGGER_EXIT_ROUNDS, SHIPPED_RECIPE
 
     recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
     overrides = {"steps": args.steps, "seed": args.train_seed, "bucket_power": args.bucket_power,
@@ -232,7 +235,8 @@ def _recipe(args: argparse.Namespace):
     finetune = recipe.finetune if args.finetune else None
     if finetune and args.finetune_steps is not None:
         finetune = dataclasses.replace(finetune, train=dataclasses.replace(finetune.train, steps=args.finetune_steps))
-    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert), finetune=finetune)
+    dagger = DAGGER_EXIT_ROUNDS if args.dagger_exit else recipe.dagger
+    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert), finetune=finetune, dagger=dagger)
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -67,6 +67,11 @@ class DaggerRound:
         path_weight=3.0))
 
 
+# The two rounds measured on the shipped weights (docs/drive_model.md, "DAgger on the exit"; reports/
+# drive_dagger_exit_trial.json): the fine-tuned weights drive exit seeds 100-159, then round 1's drive 160-219
+DAGGER_EXIT_ROUNDS: tuple[DaggerRound, ...] = (DaggerRound(), DaggerRound(routes=(("exit", tuple(range(160, 220))),)))
+
+
 @dataclass(frozen=True)
 class Recipe:
     """How the shipped `drive` weights are made (docs/drive_model.md): expert routes `episode = seed` of each

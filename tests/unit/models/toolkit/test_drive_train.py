@@ -554,6 +554,9 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
         3, 50, 0.5, 0.99, 5e-4, 200, 4.0, 0.15, 2.0)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
+    dagger = _recipe(build_parser().parse_args([*base, "--dagger-exit"])).dagger
+    assert [r.routes for r in dagger] == [(("exit", tuple(range(100, 160))),), (("exit", tuple(range(160, 220))),)]
+    assert not SHIPPED_RECIPE.dagger and all(r.train.steps == 600 for r in dagger)
 
 
 def test_slow_merges_are_the_merge_routes_stuck_behind_a_slower_car():
