@@ -499,6 +499,29 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
         assert not extra & set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) and max(extra) < EVAL_SEED_FLOOR
 
 
+def test_the_dagger_candidate_is_what_its_rounds_made_and_what_its_report_measured():
+    from pathlib import Path
+
+    from bluevla.models.config import BackboneConfig
+    from bluevla.models.toolkit.drive_ship import DAGGER_EXIT_ROUNDS
+
+    root = Path(__file__).parents[4]
+    trial = json.loads((root / "reports" / "drive_dagger_exit_trial.json").read_text())["rounds"]
+    defaults = dataclasses.asdict(TrainConfig())
+    used = set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds)
+    for measured, planned in zip([trial["round_1"], trial["round_2"]], DAGGER_EXIT_ROUNDS, strict=True):
+        config, recipe = dict(measured["training"]["config"]), dataclasses.asdict(planned.train)
+        assert recipe.pop("bf16_autocast") is None and isinstance(config.pop("bf16_autocast"), bool)
+        assert recipe == {k: config.get(k, defaults[k]) for k in recipe}
+        ((scenario, seeds),) = planned.routes
+        assert measured["collected"]["scenarios"][scenario]["routes"] == len(seeds)
+        assert not set(seeds) & used and max(seeds) < EVAL_SEED_FLOOR  # disjoint from training, held-out, evaluation
+        used |= set(seeds)
+    kept = root / trial["round_2"]["kept_in"]  # the candidate's directory: the measured weights, the drive shape
+    assert weights_sha256(kept) == trial["round_2"]["weights_sha256"]
+    assert BackboneConfig.from_dict(json.loads((kept / "bluevla_backbone.json").read_text())) == DRIVE
+
+
 def test_close_starts_are_the_racetrack_routes_that_start_behind_a_slow_car():
     pytest.importorskip("highway_env")
     from bluevla.models.toolkit.drive_data import close_starts, racetrack_starts
