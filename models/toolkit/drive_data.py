@@ -23,7 +23,6 @@ were recorded load with NaN); plus scalars scenario, seed, status.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from dataclasses import asdict, dataclass
@@ -289,14 +288,10 @@ def collect_job(scenario: str, seed: int, out_dir: str, camera_hw: tuple[int, in
 def weights_sha256(backbone: str | Path) -> str | None:
     """The sha256 of a backbone directory's model.safetensors (a preset name, or a folder without one: None): what a
     DAgger collection records of the weights that drove it."""
+    from bluevla.models.gate import sha256_file
+
     path = Path(backbone) / "model.safetensors"
-    if not path.is_file():
-        return None
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return sha256_file(path) if path.is_file() else None
 
 
 def collect(scenarios: list[str], seeds: list[int], out_dir: str | Path, camera_hw: tuple[int, int], *,

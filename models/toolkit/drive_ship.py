@@ -187,7 +187,8 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
         summary = run_training(cfg, data, work_dir / "val", out, rnd.train, log_path=work_dir / f"dagger{i}_log.jsonl",
                                progress=progress, init_dir=last_out)
         summary["before"] = {k: before[k] for k in ("init", "last", "train_minutes", "validation") if k in before}
-        summary.update({"base": before["base"]} if "base" in before else {})
+        if "base" in before:
+            summary["base"] = before["base"]
         last_out = out
     summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train),
                          "finetune": dataclasses.asdict(ft) if ft else None}
