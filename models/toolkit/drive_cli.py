@@ -136,9 +136,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.set_defaults(func=_train)
 
     r = sub.add_parser("reproduce", help="the shipped drive weights from scratch: collect the recipe's routes, train "
-                                         "from its seed, fine-tune on the racetrack's close starts too, ship (here: "
-                                         "20-28 min collection, 33 + ~12 min training with native bf16, 61 + 20 "
-                                         "min without)")
+                                         "from its seed, fine-tune on the racetrack's close starts too, two DAgger "
+                                         "rounds on the exit, ship (here: 20-28 min collection + 10 min the rounds' "
+                                         "own, 33 + ~12 + 2 x 6 min training with native bf16, 61 + 20 + 2 x 12 min "
+                                         "without)")
     r.add_argument("--work", type=Path, required=True, metavar="DIR",
                    help="shards (DIR/data, DIR/val; kept when already collected), loss log and summary")
     r.add_argument("--out", type=Path, required=True, metavar="DIR", help="backbone directory to write")
@@ -164,9 +165,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="override the fine-tune's steps (the second training, on the racetrack's close starts too)")
     r.add_argument("--no-finetune", dest="finetune", action="store_false",
                    help="the first training only (the recipe before the fine-tune, 2026-12-22)")
-    r.add_argument("--dagger-exit", dest="dagger_exit", action="store_true",
-                   help="follow the fine-tune with two DAgger rounds on the exit (drive_ship.DAGGER_EXIT_ROUNDS; "
-                        "measured, not shipped: docs/drive_model.md)")
+    r.add_argument("--no-dagger", dest="dagger", action="store_false",
+                   help="stop after the fine-tune, without the recipe's two DAgger rounds on the exit (the weights "
+                        "shipped 2026-12-23 to 12-24: docs/drive_model.md)")
     _view_option(r)
     _expert_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
@@ -220,7 +221,7 @@ def _recipe(args: argparse.Namespace):
     learning rate, warm-up, prompt-speed noise, the labelling expert; the fine-tune's steps, or none; DAgger rounds)."""
     import dataclasses
 
-    from bluevla.models.toolkit.drive_ship import DAGGER_EXIT_ROUNDS, SHIPPED_RECIPE
+    from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
 
     recipe, train = SHIPPED_RECIPE, SHIPPED_RECIPE.train
     overrides = {"steps": args.steps, "seed": args.train_seed, "bucket_power": args.bucket_power,
@@ -235,7 +236,7 @@ def _recipe(args: argparse.Namespace):
     finetune = recipe.finetune if args.finetune else None
     if finetune and args.finetune_steps is not None:
         finetune = dataclasses.replace(finetune, train=dataclasses.replace(finetune.train, steps=args.finetune_steps))
-    dagger = DAGGER_EXIT_ROUNDS if args.dagger_exit else recipe.dagger
+    dagger = recipe.dagger if args.dagger else ()
     return dataclasses.replace(recipe, train=train, expert=_expert(args.expert), finetune=finetune, dagger=dagger)
 
 

@@ -67,8 +67,8 @@ class DaggerRound:
         path_weight=3.0))
 
 
-# The two rounds measured on the shipped weights (docs/drive_model.md, "DAgger on the exit"; reports/
-# drive_dagger_exit_trial.json): the fine-tuned weights drive exit seeds 100-159, then round 1's drive 160-219
+# The two rounds that made the shipped weights (docs/drive_model.md, "DAgger on the exit";
+# reports/drive_dagger_exit.json): the fine-tuned weights drive exit seeds 100-159, then round 1's drive 160-219
 DAGGER_EXIT_ROUNDS: tuple[DaggerRound, ...] = (DaggerRound(), DaggerRound(routes=(("exit", tuple(range(160, 220))),)))
 
 
@@ -76,7 +76,7 @@ DAGGER_EXIT_ROUNDS: tuple[DaggerRound, ...] = (DaggerRound(), DaggerRound(routes
 class Recipe:
     """How the shipped `drive` weights are made (docs/drive_model.md): expert routes `episode = seed` of each
     scenario for the training and held-out seeds, one training from `train.seed`, then `finetune` from its
-    weights."""
+    weights, then the `dagger` rounds from the fine-tune's."""
 
     scenarios: tuple[str, ...] = ("highway", "merge", "racetrack", "exit")
     train_seeds: tuple[int, ...] = tuple(range(60))
@@ -91,8 +91,9 @@ class Recipe:
     # then a fine-tune with more routes of two situations the first training rarely saw (None: the first training
     # only): racetrack starts close behind a slow car, merges stuck behind a slower car past the ramp
     finetune: Finetune | None = field(default_factory=Finetune)
-    # then DAgger rounds, each driven by the weights before it (none: the fine-tune is what ships)
-    dagger: tuple[DaggerRound, ...] = ()
+    # then DAgger rounds, each driven by the weights before it (none: the fine-tune is what ships, as it did
+    # until 2026-12-24): two on the exit, whose lane changes the model started beside the car it had to let by
+    dagger: tuple[DaggerRound, ...] = DAGGER_EXIT_ROUNDS
 
 
 SHIPPED_LABELS = ExpertConfig(merging_leaders=False, name_alongside=False)

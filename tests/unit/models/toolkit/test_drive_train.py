@@ -499,17 +499,17 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
         assert not extra & set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) and max(extra) < EVAL_SEED_FLOOR
 
 
-def test_the_dagger_candidate_is_what_its_rounds_made_and_what_its_report_measured():
+def test_the_shipped_weights_are_what_the_recipes_dagger_rounds_made_and_what_their_report_measured():
     from pathlib import Path
 
+    from bluevla.models.backbone import WEIGHTS_ROOT
     from bluevla.models.config import BackboneConfig
-    from bluevla.models.toolkit.drive_ship import DAGGER_EXIT_ROUNDS
 
     root = Path(__file__).parents[4]
-    trial = json.loads((root / "reports" / "drive_dagger_exit_trial.json").read_text())["rounds"]
+    rounds = json.loads((root / "reports" / "drive_dagger_exit.json").read_text())["rounds"]
     defaults = dataclasses.asdict(TrainConfig())
     used = set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds)
-    for measured, planned in zip([trial["round_1"], trial["round_2"]], DAGGER_EXIT_ROUNDS, strict=True):
+    for measured, planned in zip([rounds["round_1"], rounds["round_2"]], SHIPPED_RECIPE.dagger, strict=True):
         config, recipe = dict(measured["training"]["config"]), dataclasses.asdict(planned.train)
         assert recipe.pop("bf16_autocast") is None and isinstance(config.pop("bf16_autocast"), bool)
         assert recipe == {k: config.get(k, defaults[k]) for k in recipe}
@@ -517,9 +517,11 @@ def test_the_dagger_candidate_is_what_its_rounds_made_and_what_its_report_measur
         assert measured["collected"]["scenarios"][scenario]["routes"] == len(seeds)
         assert not set(seeds) & used and max(seeds) < EVAL_SEED_FLOOR  # disjoint from training, held-out, evaluation
         used |= set(seeds)
-    kept = root / trial["round_2"]["kept_in"]  # the candidate's directory: the measured weights, the drive shape
-    assert weights_sha256(kept) == trial["round_2"]["weights_sha256"]
-    assert BackboneConfig.from_dict(json.loads((kept / "bluevla_backbone.json").read_text())) == DRIVE
+    shipped = rounds["round_2"]  # the last round's weights are the package's, in the drive preset's shape
+    package = WEIGHTS_ROOT / "drive"
+    assert (root / shipped["kept_in"]).resolve() == package.resolve()
+    assert weights_sha256(package) == shipped["weights_sha256"]
+    assert BackboneConfig.from_dict(json.loads((package / "bluevla_backbone.json").read_text())) == DRIVE
 
 
 def test_close_starts_are_the_racetrack_routes_that_start_behind_a_slow_car():
@@ -577,9 +579,10 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
         3, 50, 0.5, 0.99, 5e-4, 200, 4.0, 0.15, 2.0)
     assert SHIPPED_RECIPE.train.seed != 3
     assert dataclasses.replace(recipe, train=SHIPPED_RECIPE.train) == SHIPPED_RECIPE  # data and the rest unchanged
-    dagger = _recipe(build_parser().parse_args([*base, "--dagger-exit"])).dagger
+    dagger = SHIPPED_RECIPE.dagger  # the shipped weights' two exit rounds; --no-dagger stops after the fine-tune
     assert [r.routes for r in dagger] == [(("exit", tuple(range(100, 160))),), (("exit", tuple(range(160, 220))),)]
-    assert not SHIPPED_RECIPE.dagger and all(r.train.steps == 600 for r in dagger)
+    assert all(r.train.steps == 600 for r in dagger)
+    assert _recipe(build_parser().parse_args([*base, "--no-dagger"])) == dataclasses.replace(SHIPPED_RECIPE, dagger=())
 
 
 def test_slow_merges_are_the_merge_routes_stuck_behind_a_slower_car():
