@@ -4,9 +4,8 @@
 # shards 90-93), two scenarios at a time against the server (2 cores), then `bluevla analyze results`; the random
 # `tiny` preset in direct mode as the floor; commentary accuracy (eval-text) and bench-model latencies.
 # Run from the repository root with the venv's bin on PATH. Routes per scenario and mode: N_<mode>_<scenario>,
-# else N_<mode> (N_direct also sets the tiny preset's), else N (default 30); N_tiny routes per scenario for the
-# random preset (default 5); BACKBONE: the trained backbone to serve (default the shipped `drive`; a directory to
-# measure a candidate before shipping it).
+# else N_<mode>, else N (default 30); N_tiny routes per scenario for the random preset (default 5); BACKBONE: the
+# trained backbone to serve (default the shipped `drive`; a directory to measure a candidate before shipping it).
 OUT=${OUT:-/tmp/drive_eval}
 PORT=${PORT:-8011}
 N=${N:-30}
@@ -20,7 +19,7 @@ drive() {  # drive <mode> <label> <routes> <scenario>...: at most two sims at on
   mode=$1 label=$2 n=$3; shift 3
   PIDS=""
   for scenario in "$@"; do
-    eval k=\${N_${mode}_${scenario}:-\${N_${mode}:-$n}}
+    eval k=\${N_${mode}_${scenario}:-$n}
     [ "$k" -gt 0 ] || continue
     bluevla sim --url http://127.0.0.1:$PORT --scenario $scenario --mode $mode --episodes $k --seed 1000 \
       --out $OUT/$label/$scenario-$mode --no-progress > $OUT/$label-$scenario-$mode.log 2>&1 &
@@ -42,7 +41,8 @@ serve() {  # serve <backbone>: start it on $PORT, set SERVER
 serve $BACKBONE
 trap 'kill $SERVER 2>/dev/null' EXIT
 for mode in $MODES; do
-  drive $mode drive $N $SCENARIOS
+  eval n=\${N_${mode}:-$N}
+  drive $mode drive $n $SCENARIOS
 done
 kill $SERVER; wait $SERVER 2>/dev/null
 
