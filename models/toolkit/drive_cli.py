@@ -126,6 +126,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="weight of a training-only loss that makes the prompt's last position state what the "
                         "expert's reason rests on (drive_train.TrainConfig.aux_weight; shards with the expert's "
                         "terms) [0: off]")
+    t.add_argument("--aux-outputs", dest="aux_outputs", default="all", choices=("all", "car"),
+                   help="what the --aux-weight head states: all five terms, or the nearest car's presence, gap and "
+                        "speed only (drive_train.TrainConfig.aux_outputs) [all]")
+    t.add_argument("--aux-until", dest="aux_until", type=int, default=0, metavar="STEP",
+                   help="the head's weight falls linearly to 0 at this step (drive_train.TrainConfig.aux_until) "
+                        "[0: constant]")
     t.add_argument("--bucket-power", dest="bucket_power", type=float, default=0.0,
                    help=f"{BUCKET_HELP} [0]")
     t.add_argument("--log", type=Path, metavar="JSONL", help="loss log, one JSON line every --log-every steps")
@@ -203,7 +209,7 @@ def _train(args: argparse.Namespace) -> int:
                     prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel,
                     path_weight=args.path_weight, text_weight=args.text_weight,
                     text_speed_from_prompt=args.text_speed_from_prompt, reason_weight=args.reason_weight,
-                    aux_weight=args.aux_weight)
+                    aux_weight=args.aux_weight, aux_outputs=args.aux_outputs, aux_until=args.aux_until)
     cfg = _config(args.backbone, args.camera_view)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)

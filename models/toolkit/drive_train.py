@@ -83,6 +83,13 @@ class TrainConfig:
     # weights found none of it in their states (docs/drive_model.md). 0: off; rows of shards collected before the
     # terms were recorded have none and are skipped.
     aux_weight: float = 0.0
+    # Which of `aux_targets` the head is asked for: "all" five, or "car" (presence, gap, speed difference: the
+    # bend's cut and the IDM's rule are left out). At weight 1 the five lifted the exit's lane changes in the first
+    # training and cost the racetrack its lanes (docs/drive_model.md); the rule's L1 is the largest of the five.
+    aux_outputs: str = "all"
+    # The head's weight falls linearly from `aux_weight` to 0 at this step and stays 0 after it (0: constant), so
+    # the image features are formed with the cars in them and the last steps belong to the action and text alone.
+    aux_until: int = 0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -141,8 +148,12 @@ class SampleMaker:
     """Dataset rows → tokenised `Sample`s, exactly as the policy would build the prompt for that frame."""
 
     def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
-                 seed: int = 0, text_speed_from_prompt: bool = False, reason_weight: float = 1.0):
+                 seed: int = 0, text_speed_from_prompt: bool = False, reason_weight: float = 1.0,
+                 aux_outputs: str = "all"):
+        if aux_outputs not in AUX_OUTPUT_SETS:
+            raise ValueError(f"aux_outputs: {aux_outputs!r} is not one of {', '.join(AUX_OUTPUT_SETS)}")
         self.model, self.cfg = model, model.cfg
+        self.aux_outputs = aux_outputs  # `TrainConfig.aux_outputs`
         self.prompts = PromptBuilder(model.tokenizer)
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor | None]] = {}
         self.reason_weight = reason_weight  # `TrainConfig.reason_weight`
@@ -204,12 +215,28 @@ class SampleMaker:
             route=torch.from_numpy(np.asarray(data.route[i], np.float32)),
             speed_wps=torch.from_numpy(np.asarray(data.speed_wps[i], np.float32)),
             text_weights=self.text_weights(text),
-            aux=aux_targets(data.terms[i], float(data.speed[i])) if data.terms is not None else None,
+            aux=self.aux(data, i),
         )
+
+    def aux(self, data: Dataset, i: int) -> torch.Tensor | None:
+        """Row `i`'s `aux_targets`, those outside `aux_outputs` set to NaN (not applicable, so not trained)."""
+        targets = aux_targets(data.terms[i], float(data.speed[i])) if data.terms is not None else None
+        if targets is not None and self.aux_outputs == "car":
+            targets[AUX_CAR_OUTPUTS:] = float("nan")
+        return targets
 
 
 AUX_PRESENT_M = 60.0  # a car this close along the route (the expert's look-ahead) counts as present
 AUX_OUTPUTS = 5  # present (logit), gap, speed difference, bend cut, interaction - free
+AUX_CAR_OUTPUTS = 3  # the first three: what the nearest car is (`TrainConfig.aux_outputs` "car")
+AUX_OUTPUT_SETS = ("all", "car")
+
+
+def aux_weight_at(step: int, c: TrainConfig) -> float:
+    """The head's weight at `step`: `aux_weight`, falling linearly to 0 at `aux_until` when that is set."""
+    if c.aux_until <= 0:
+        return c.aux_weight
+    return c.aux_weight * max(0.0, 1.0 - step / c.aux_until)
 
 
 def aux_targets(terms: np.ndarray, speed: float) -> torch.Tensor | None:
@@ -339,7 +366,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed,
-                       text_speed_from_prompt=c.text_speed_from_prompt, reason_weight=c.reason_weight)
+                       text_speed_from_prompt=c.text_speed_from_prompt, reason_weight=c.reason_weight,
+                       aux_outputs=c.aux_outputs)
     # validation sees the prompts the policy builds
     exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
@@ -366,7 +394,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             batch = order[step * c.batch_size:(step + 1) * c.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight,
-                              path_weight=c.path_weight, aux_head=head, aux_weight=c.aux_weight)
+                              path_weight=c.path_weight, aux_head=head, aux_weight=aux_weight_at(step, c))
             opt.zero_grad(set_to_none=True)
             loss.total.backward()
             torch.nn.utils.clip_grad_norm_(clipped, c.grad_clip)

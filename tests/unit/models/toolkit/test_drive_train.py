@@ -30,6 +30,7 @@ from bluevla.models.toolkit.drive_train import (
     action_buckets,
     aux_head,
     aux_targets,
+    aux_weight_at,
     batch_order,
     cpu_has_native_bf16,
     make_dataset,
@@ -208,6 +209,26 @@ def test_the_aux_loss_joins_the_total_only_when_asked_and_falls_in_training(tmp_
     train(SMALL, data, config, progress=False, log_path=tmp_path / "log.jsonl")
     aux = [json.loads(line)["aux"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert len(aux) == 25 and np.mean(aux[-5:]) < 0.85 * aux[0]
+
+
+def test_the_aux_head_can_be_asked_for_the_car_only_and_fade_out():
+    model = build_backbone(SMALL)
+    data = toy_dataset(6)
+    data.terms = toy_terms(data)
+    blocked = next(i for i, t in enumerate(data.text) if t.startswith("Slowing"))
+    every, car = SampleMaker(model)(data, blocked).aux, SampleMaker(model, aux_outputs="car")(data, blocked).aux
+    assert torch.equal(car[:3], every[:3]) and torch.isfinite(every).all() and torch.isnan(car[3:]).all()
+    with pytest.raises(ValueError, match="aux_outputs"):
+        SampleMaker(model, aux_outputs="bend")
+    c = TrainConfig(aux_weight=1.0, aux_until=100)
+    assert [aux_weight_at(s, c) for s in (0, 50, 100, 150)] == [1.0, 0.5, 0.0, 0.0]
+    assert aux_weight_at(150, TrainConfig(aux_weight=0.3)) == 0.3  # 0: constant
+    # the faded head's loss is still logged, and only what it is asked for moves the total
+    samples = [SampleMaker(model, aux_outputs="car")(data, i) for i in range(6)]
+    head = aux_head(SMALL.language.hidden_size, seed=0)
+    with torch.no_grad():
+        plain, faded = losses(model, samples), losses(model, samples, aux_head=head, aux_weight=0.0)
+    assert faded.aux is not None and float(faded.total) == pytest.approx(float(plain.total), rel=1e-6)
 
 
 def test_path_weight_scales_the_route_l1_in_the_total_only():
