@@ -1,7 +1,7 @@
 """How much a backbone's direct action follows the speed written in its prompt (usage: python
 measure_speed_reliance.py VAL_DIR JSON BACKBONE...; run with the venv's python).
 
-Every 4th held-out frame of merge and highway is decoded twice in direct mode, with the prompt's "Current speed"
+Every 4th held-out frame of merge, highway and exit is decoded twice in direct mode, with the prompt's "Current speed"
 shifted by -3 and +3 m/s and the image unchanged; the slope is the change of the predicted end speed (the last
 speed-waypoint step) per m/s of prompt speed. Near 0: the action comes from the image; near 1: the model carries
 the ego's speed on whatever it sees, the behaviour-cloning inertia that drives into slower cars in closed loop.
@@ -39,7 +39,7 @@ def main(val_dir: str, json_path: str, backbones: list[str]) -> None:
         policy = load_policy(name, gate_kind="never")
         data = make_dataset(load_shards(val_dir, policy.model.cfg.camera_view))
         report["backbones"][name] = row = {}
-        for scenario in ("merge", "highway"):
+        for scenario in ("merge", "highway", "exit"):
             s = slopes(policy, data, np.flatnonzero(data.scenario == scenario)[::4])
             row[scenario] = {"frames": len(s), "slope_mean": round(float(np.mean(s)), 3),
                              "slope_median": round(float(np.median(s)), 3)}

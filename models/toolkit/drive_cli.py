@@ -126,9 +126,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="weight of a training-only loss that makes the prompt's last position state what the "
                         "expert's reason rests on (drive_train.TrainConfig.aux_weight; shards with the expert's "
                         "terms) [0: off]")
-    t.add_argument("--aux-outputs", dest="aux_outputs", default="all", choices=("all", "car"),
-                   help="what the --aux-weight head states: all five terms, or the nearest car's presence, gap and "
-                        "speed only (drive_train.TrainConfig.aux_outputs) [all]")
+    t.add_argument("--aux-outputs", dest="aux_outputs", default="all", choices=("all", "car+bend", "car"),
+                   help="what the --aux-weight head states: all five terms, all but the IDM's rule, or the nearest "
+                        "car's presence, gap and speed only (drive_train.TrainConfig.aux_outputs) [all]")
     t.add_argument("--aux-until", dest="aux_until", type=int, default=0, metavar="STEP",
                    help="the head's weight falls linearly to 0 at this step (drive_train.TrainConfig.aux_until) "
                         "[0: constant]")

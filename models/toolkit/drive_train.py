@@ -83,9 +83,9 @@ class TrainConfig:
     # weights found none of it in their states (docs/drive_model.md). 0: off; rows of shards collected before the
     # terms were recorded have none and are skipped.
     aux_weight: float = 0.0
-    # Which of `aux_targets` the head is asked for: "all" five, or "car" (presence, gap, speed difference: the
-    # bend's cut and the IDM's rule are left out). At weight 1 the five lifted the exit's lane changes in the first
-    # training and cost the racetrack its lanes (docs/drive_model.md); the rule's L1 is the largest of the five.
+    # Which of `aux_targets` the head is asked for (`AUX_OUTPUT_SETS`): "all" five, "car+bend" (not the IDM's
+    # rule, a function of the ego's speed: asked for it, the model reads the prompt's speed again, the inertia the
+    # prompt noise is there against; docs/drive_model.md) or "car" (the nearest car's presence, gap and speed).
     aux_outputs: str = "all"
     # The head's weight falls linearly from `aux_weight` to 0 at this step and stays 0 after it (0: constant), so
     # the image features are formed with the cars in them and the last steps belong to the action and text alone.
@@ -221,15 +221,17 @@ class SampleMaker:
     def aux(self, data: Dataset, i: int) -> torch.Tensor | None:
         """Row `i`'s `aux_targets`, those outside `aux_outputs` set to NaN (not applicable, so not trained)."""
         targets = aux_targets(data.terms[i], float(data.speed[i])) if data.terms is not None else None
-        if targets is not None and self.aux_outputs == "car":
-            targets[AUX_CAR_OUTPUTS:] = float("nan")
+        if targets is not None:
+            targets[AUX_OUTPUT_SETS[self.aux_outputs]:] = float("nan")
         return targets
 
 
 AUX_PRESENT_M = 60.0  # a car this close along the route (the expert's look-ahead) counts as present
 AUX_OUTPUTS = 5  # present (logit), gap, speed difference, bend cut, interaction - free
-AUX_CAR_OUTPUTS = 3  # the first three: what the nearest car is (`TrainConfig.aux_outputs` "car")
-AUX_OUTPUT_SETS = ("all", "car")
+# `TrainConfig.aux_outputs` → how many of the leading outputs the head is trained on: "car" the nearest car's
+# presence, gap and speed difference; "car+bend" also the bend's cut; "all" also the IDM's rule, whose free-road
+# term 1 - (v / v0)^4 is a function of the ego's own speed (and so of the prompt's)
+AUX_OUTPUT_SETS = {"all": AUX_OUTPUTS, "car+bend": 4, "car": 3}
 
 
 def aux_weight_at(step: int, c: TrainConfig) -> float:

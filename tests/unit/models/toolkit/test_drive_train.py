@@ -218,6 +218,8 @@ def test_the_aux_head_can_be_asked_for_the_car_only_and_fade_out():
     blocked = next(i for i, t in enumerate(data.text) if t.startswith("Slowing"))
     every, car = SampleMaker(model)(data, blocked).aux, SampleMaker(model, aux_outputs="car")(data, blocked).aux
     assert torch.equal(car[:3], every[:3]) and torch.isfinite(every).all() and torch.isnan(car[3:]).all()
+    bend = SampleMaker(model, aux_outputs="car+bend")(data, blocked).aux
+    assert torch.equal(bend[:4], every[:4]) and torch.isnan(bend[4:]).all()
     with pytest.raises(ValueError, match="aux_outputs"):
         SampleMaker(model, aux_outputs="bend")
     c = TrainConfig(aux_weight=1.0, aux_until=100)
