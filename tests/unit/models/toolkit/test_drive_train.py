@@ -532,7 +532,8 @@ def test_the_shipped_weights_are_what_the_recipes_dagger_rounds_made_and_what_th
     rounds = json.loads((root / "reports" / "drive_dagger_exit.json").read_text())["rounds"]
     defaults = dataclasses.asdict(TrainConfig())
     used = set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds)
-    for measured, planned in zip([rounds["round_1"], rounds["round_2"]], SHIPPED_RECIPE.dagger, strict=True):
+    measured_rounds = [rounds[f"round_{i}"] for i in range(1, len(SHIPPED_RECIPE.dagger) + 1)]
+    for measured, planned in zip(measured_rounds, SHIPPED_RECIPE.dagger, strict=True):
         config, recipe = dict(measured["training"]["config"]), dataclasses.asdict(planned.train)
         assert recipe.pop("bf16_autocast") is None and isinstance(config.pop("bf16_autocast"), bool)
         assert recipe == {k: config.get(k, defaults[k]) for k in recipe}
@@ -540,7 +541,7 @@ def test_the_shipped_weights_are_what_the_recipes_dagger_rounds_made_and_what_th
         assert measured["collected"]["scenarios"][scenario]["routes"] == len(seeds)
         assert not set(seeds) & used and max(seeds) < EVAL_SEED_FLOOR  # disjoint from training, held-out, evaluation
         used |= set(seeds)
-    shipped = rounds["round_2"]  # the last round's weights are the package's, in the drive preset's shape
+    shipped = measured_rounds[-1]  # the last round's weights are the package's, in the drive preset's shape
     package = WEIGHTS_ROOT / "drive"
     assert (root / shipped["kept_in"]).resolve() == package.resolve()
     assert weights_sha256(package) == shipped["weights_sha256"]
