@@ -84,8 +84,10 @@ class TrainConfig:
     # terms were recorded have none and are skipped.
     aux_weight: float = 0.0
     # Which of `aux_targets` the head is asked for (`AUX_OUTPUT_SETS`): "all" five, "car+bend" (not the IDM's
-    # rule, a function of the ego's speed: asked for it, the model reads the prompt's speed again, the inertia the
-    # prompt noise is there against; docs/drive_model.md) or "car" (the nearest car's presence, gap and speed).
+    # rule, a function of the ego's speed) or "car" (the nearest car's presence, gap and speed). Faded by step 2000,
+    # "all" made the model follow the prompt's speed again (slope 0.84 on highway, the inertia the prompt noise is
+    # there against), "car+bend" less (0.14-0.18 on highway and merge, where it then lost merge routes), "car" not
+    # at all (docs/drive_model.md, "The head faded out of the first training").
     aux_outputs: str = "all"
     # The head's weight falls linearly from `aux_weight` to 0 at this step and stays 0 after it (0: constant), so
     # the image features are formed with the cars in them and the last steps belong to the action and text alone.
