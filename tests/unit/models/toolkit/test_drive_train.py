@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -222,6 +223,14 @@ def test_the_aux_head_can_be_asked_for_the_car_only_and_fade_out():
     assert torch.equal(bend[:4], every[:4]) and torch.isnan(bend[4:]).all()
     with pytest.raises(ValueError, match="aux_outputs"):
         SampleMaker(model, aux_outputs="bend")
+    from bluevla.models.toolkit.drive_train import AUX_OUTPUT_SETS
+    from bluevla.service.cli import build_parser
+
+    base = ["train-backbone", "train", "--data", str(Path(__file__).parent), "--out", "o", "--aux-outputs"]
+    for name in AUX_OUTPUT_SETS:  # the CLI lists the sets itself (it does not import torch): the same names
+        assert build_parser().parse_args([*base, name]).aux_outputs == name
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([*base, "bend"])
     c = TrainConfig(aux_weight=1.0, aux_until=100)
     assert [aux_weight_at(s, c) for s in (0, 50, 100, 150)] == [1.0, 0.5, 0.0, 0.0]
     assert aux_weight_at(150, TrainConfig(aux_weight=0.3)) == 0.3  # 0: constant
