@@ -55,13 +55,17 @@ def _expert(name: str):
     return SHIPPED_LABELS if name == "shipped" else ExpertConfig()
 
 
-def _config(name: str, camera_view: str | None):
-    """The preset, in `camera_view` when one is given."""
+def _config(name: str, camera_view: str | None, vision_layers: int | None = None):
+    """The preset, in `camera_view` and with a vision tower `vision_layers` deep when those are given."""
     import dataclasses
 
     from bluevla.models.config import preset
 
     cfg = preset(name)
+    if vision_layers is not None:
+        if vision_layers < 1:
+            raise SystemExit(f"--vision-layers: must be at least 1, got {vision_layers}")
+        cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, num_layers=vision_layers))
     return cfg if camera_view is None else dataclasses.replace(cfg, camera_view=camera_view)
 
 
@@ -102,6 +106,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--backbone", default="drive", help="preset to train [drive]")
     t.add_argument("--init", type=Path, metavar="DIR",
                    help="go on from this backbone directory's weights (a DAgger round) [fresh weights from --seed]")
+    t.add_argument("--vision-layers", dest="vision_layers", type=int, metavar="N",
+                   help="a vision tower N layers deep instead of the preset's (the written config says so; with "
+                        "--init it must match that directory's)")
     t.add_argument("--steps", type=int, default=200)
     t.add_argument("--warmup", type=int, default=20, help="linear warm-up steps [20]")
     t.add_argument("--batch-size", dest="batch_size", type=int, default=8)
@@ -210,7 +217,7 @@ def _train(args: argparse.Namespace) -> int:
                     path_weight=args.path_weight, text_weight=args.text_weight,
                     text_speed_from_prompt=args.text_speed_from_prompt, reason_weight=args.reason_weight,
                     aux_weight=args.aux_weight, aux_outputs=args.aux_outputs, aux_until=args.aux_until)
-    cfg = _config(args.backbone, args.camera_view)
+    cfg = _config(args.backbone, args.camera_view, args.vision_layers)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
     return _print_summary(summary)
