@@ -129,7 +129,9 @@ TINY = BackboneConfig(
 #   2 KV heads of 64 (Qwen2-0.5B: 14 and 2 of 64), FFN 512: a training step costs a third of tiny's LLM;
 # - the tokenizer's merges learnt on the expert's commentary (tokenizer.DRIVE_CORPUS), so a comment is ~15 tokens;
 # - the world-aligned camera view: the ego_forward one (`train-backbone reproduce --camera-view ego_forward`) was
-#   tried and drove worse (docs/drive_model.md#what-the-camera-shows).
+#   tried and drove worse (docs/drive_model.md#what-the-camera-shows);
+# - the tower's depth: 4 layers (`train-backbone train --vision-layers 4`) fit the held-out frames better and drove
+#   worse (docs/drive_model.md#a-deeper-vision-tower-tried-2026-12-25-evening).
 DRIVE = BackboneConfig(
     name="drive",
     vision=VisionConfig(hidden_size=192, num_layers=2, num_heads=3, intermediate_size=768, image_size=192,
