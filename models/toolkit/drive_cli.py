@@ -29,6 +29,14 @@ def _dirs(text: str) -> list[Path]:
     return dirs
 
 
+def _at_least_one(text: str) -> int:
+    """A count of layers: an int >= 1 (argparse names the option when it is not)."""
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
 def _view_option(parser: argparse.ArgumentParser) -> None:
     from bluevla.clients.protocol import CAMERA_VIEWS
 
@@ -63,8 +71,6 @@ def _config(name: str, camera_view: str | None, vision_layers: int | None = None
 
     cfg = preset(name)
     if vision_layers is not None:
-        if vision_layers < 1:
-            raise SystemExit(f"--vision-layers: must be at least 1, got {vision_layers}")
         cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, num_layers=vision_layers))
     return cfg if camera_view is None else dataclasses.replace(cfg, camera_view=camera_view)
 
@@ -106,7 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--backbone", default="drive", help="preset to train [drive]")
     t.add_argument("--init", type=Path, metavar="DIR",
                    help="go on from this backbone directory's weights (a DAgger round) [fresh weights from --seed]")
-    t.add_argument("--vision-layers", dest="vision_layers", type=int, metavar="N",
+    t.add_argument("--vision-layers", dest="vision_layers", type=_at_least_one, metavar="N",
                    help="a vision tower N layers deep instead of the preset's (the written config says so; with "
                         "--init it must match that directory's)")
     t.add_argument("--steps", type=int, default=200)

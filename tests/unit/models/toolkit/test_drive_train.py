@@ -595,7 +595,7 @@ def test_train_backbone_takes_another_camera_view_for_a_candidate():
         build_parser().parse_args(["train-backbone", "collect", "--out", "o", "--camera-view", "side"])
 
 
-def test_train_takes_a_deeper_vision_tower_and_builds_it(tmp_path):
+def test_train_takes_a_deeper_vision_tower_and_builds_it(tmp_path, capsys):
     from bluevla.models.toolkit.drive_cli import _config
     from bluevla.service.cli import build_parser
 
@@ -605,8 +605,11 @@ def test_train_takes_a_deeper_vision_tower_and_builds_it(tmp_path):
     assert cfg.vision.num_layers == 3 != DRIVE.vision.num_layers
     assert dataclasses.replace(cfg, vision=DRIVE.vision) == DRIVE
     assert len(build_backbone(cfg).vlm.model.vision_tower.encoder.layer) == 3
-    with pytest.raises(SystemExit, match="--vision-layers"):
-        _config("drive", None, 0)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train-backbone", "train", "--data", str(tmp_path), "--out", "o",
+                                   "--vision-layers", "0"])
+    assert "--vision-layers: must be at least 1, got 0" in capsys.readouterr().err
+
 
 def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe():
     from bluevla.models.toolkit.drive_cli import _recipe
