@@ -177,9 +177,10 @@ def test_activation_ratio_rules_match_the_traffic(prometheus, traffic) -> None:
 def test_fps_rule_counts_the_frames_of_the_last_minute(prometheus, traffic) -> None:
     frames = LANGUAGE_FRAMES + DIRECT_FRAMES
     per_minute = 60 * _recorded(prometheus, "job:bluevla_fps:rate1m", job="bluevla")
-    # rate() extrapolates the sampled span by up to 1.1 scrape intervals at each end; with a few seconds of traffic
-    # that is up to ~30 % more (a clean-clone run measured 6.37 for 5 frames)
-    assert frames <= per_minute <= frames * 1.5, per_minute
+    # rate() extrapolates the sampled span S by up to 1.1 scrape intervals at each end, so it reads up to
+    # (S + 2.2 * SCRAPE_S) / S times the increase; `traffic` waits at least 2 scrapes past the last frame, so S >= 2
+    # scrapes and the factor stays under 2.1 (clean-clone runs measured 6.37 and 7.51 for 5 frames)
+    assert frames <= per_minute <= frames * (2 + 2.2) / 2, per_minute
 
 
 def test_latency_quantile_rules_match_the_server_histograms(prometheus, traffic) -> None:
