@@ -37,6 +37,7 @@ class Sample:
     speed_wps: torch.Tensor  # (10, 2) ego frame metres
     text_weights: torch.Tensor | None = None  # (L,) cross-entropy weight per commentary token (None: all 1)
     aux: torch.Tensor | None = None  # (5,) drive_train.aux_targets, NaN where one does not apply (None: no terms)
+    speed_weight: float = 1.0  # weight of this row's speed-waypoint L1 in the total (drive_train.slow_rows)
 
 
 @dataclass(frozen=True)
@@ -118,18 +119,21 @@ def aux_loss(head: torch.nn.Module, last: torch.Tensor, targets: torch.Tensor) -
 def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0,
            aux_head: torch.nn.Module | None = None, aux_weight: float = 0.0) -> Losses:
     """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens. `path_weight`
-    scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs).
-    `aux_head`: plus `aux_weight` x `aux_loss` on the rows that have auxiliary targets."""
+    scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs), as each
+    sample's `speed_weight` scales its speed waypoints' L1. `aux_head`: plus `aux_weight` x `aux_loss` on the
+    rows that have auxiliary targets."""
     _, hidden, sizes = packed_forward(model, samples)
     n_q = model.cfg.num_queries
-    l1_direct, l1_lang, l1_routes, logits_all, targets_all = [], [], [], [], []
+    l1_direct, l1_lang, l1_routes, extra_speed, logits_all, targets_all = [], [], [], [], [], []
     for i, (s, (t, n_text)) in enumerate(zip(samples, sizes)):
         h = hidden[i]
         for queries, bucket in ((h[t:t + n_q], l1_direct), (h[t + n_q + n_text:t + 2 * n_q + n_text], l1_lang)):
             route, speed_wps = model.action_from_queries(queries)
-            l1_route = F.l1_loss(route, s.route)
-            bucket.append(l1_route + F.l1_loss(speed_wps, s.speed_wps))
+            l1_route, l1_speed = F.l1_loss(route, s.route), F.l1_loss(speed_wps, s.speed_wps)
+            bucket.append(l1_route + l1_speed)
             l1_routes.append(l1_route)
+            if s.speed_weight != 1.0:
+                extra_speed.append((s.speed_weight - 1.0) * l1_speed)
         logits_all.append(commentary_logits(model, h, t, n_text))
         targets_all.append(s.text_ids)
     logits, targets = torch.cat(logits_all), torch.cat(targets_all)
@@ -144,6 +148,8 @@ def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: 
     total = direct + language + text_weight * text_term
     if path_weight != 1.0:  # kept out otherwise, so the default total is the same floats as before the option
         total = total + (path_weight - 1.0) * 2 * torch.stack(l1_routes).mean()  # both modes' route L1s
+    if extra_speed:  # the weighted rows' speed L1s, over the batch as the mode's mean is
+        total = total + torch.stack(extra_speed).sum() / len(samples)
     aux = None
     rows = [i for i, s in enumerate(samples) if s.aux is not None]
     if aux_head is not None and rows:

@@ -135,6 +135,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--reason-weight", dest="reason_weight", type=float, default=1.0, metavar="W",
                    help="cross-entropy weight of the commentary's first word and reason (car / bend / gap) against "
                         "its other tokens (drive_train.TrainConfig.reason_weight) [1]")
+    t.add_argument("--slow-weight", dest="slow_weight", type=float, default=1.0, metavar="W",
+                   help="weight of the speed waypoints' L1 on the rows where the expert brakes with a car within "
+                        "20 m (drive_train.TrainConfig.slow_weight; shards with the expert's terms) [1]")
     t.add_argument("--aux-weight", dest="aux_weight", type=float, default=0.0, metavar="W",
                    help="weight of a training-only loss that makes the prompt's last position state what the "
                         "expert's reason rests on (drive_train.TrainConfig.aux_weight; shards with the expert's "
@@ -222,7 +225,8 @@ def _train(args: argparse.Namespace) -> int:
                     prompt_speed_noise=args.prompt_speed_noise, prompt_speed_noise_rel=args.prompt_speed_noise_rel,
                     path_weight=args.path_weight, text_weight=args.text_weight,
                     text_speed_from_prompt=args.text_speed_from_prompt, reason_weight=args.reason_weight,
-                    aux_weight=args.aux_weight, aux_outputs=args.aux_outputs, aux_until=args.aux_until)
+                    aux_weight=args.aux_weight, aux_outputs=args.aux_outputs, aux_until=args.aux_until,
+                    slow_weight=args.slow_weight)
     cfg = _config(args.backbone, args.camera_view, args.vision_layers)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)

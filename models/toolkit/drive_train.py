@@ -30,6 +30,7 @@ from bluevla.models.toolkit.drive_batch import Losses, Sample, losses
 from bluevla.models.toolkit.drive_data import token_kind
 
 SPOKEN_SPEED = re.compile(r"at \d+ m/s\.")  # the ego's speed in the expert's commentary (clients/sim/expert.py)
+SLOW_DROP_M_S, SLOW_CAR_GAP_M = 2.0, 20.0  # `slow_rows`: how much the expert slows, how close the car is
 STUCK_SPEED_M_S = 1.0  # frames of an expert stopped for a "bend" (its rare blocked routes) teach nothing good
 
 
@@ -92,6 +93,11 @@ class TrainConfig:
     # The head's weight falls linearly from `aux_weight` to 0 at this step and stays 0 after it (0: constant), so
     # the image features are formed with the cars in them and the last steps belong to the action and text alone.
     aux_until: int = 0
+    # Weight of the speed waypoints' L1 on the rows where the expert brakes with a car close (`slow_rows`: it ends its
+    # speed waypoints more than 2 m/s under its speed, the nearest car within 20 m, alongside included). The exit's
+    # failures are collisions at its lane changes, where the model drives 1-2 m/s faster than the expert beside the
+    # car it should let by (docs/drive_model.md); those rows are 5.8 % of the exit's. 1: every row weighs the same.
+    slow_weight: float = 1.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -151,7 +157,7 @@ class SampleMaker:
 
     def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
                  seed: int = 0, text_speed_from_prompt: bool = False, reason_weight: float = 1.0,
-                 aux_outputs: str = "all"):
+                 aux_outputs: str = "all", slow_weight: float = 1.0):
         if aux_outputs not in AUX_OUTPUT_SETS:
             raise ValueError(f"aux_outputs: {aux_outputs!r} is not one of {', '.join(AUX_OUTPUT_SETS)}")
         self.model, self.cfg = model, model.cfg
@@ -159,6 +165,7 @@ class SampleMaker:
         self.prompts = PromptBuilder(model.tokenizer)
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor | None]] = {}
         self.reason_weight = reason_weight  # `TrainConfig.reason_weight`
+        self.slow_weight = slow_weight  # `TrainConfig.slow_weight`
         # `TrainConfig.prompt_speed_noise` and `_rel`; both 0 build the policy's exact prompts
         self.speed_noise, self.speed_noise_rel = speed_noise, speed_noise_rel
         self.text_speed_from_prompt = text_speed_from_prompt  # `TrainConfig.text_speed_from_prompt`
@@ -218,7 +225,15 @@ class SampleMaker:
             speed_wps=torch.from_numpy(np.asarray(data.speed_wps[i], np.float32)),
             text_weights=self.text_weights(text),
             aux=self.aux(data, i),
+            speed_weight=self.speed_weight(data, i),
         )
+
+    def speed_weight(self, data: Dataset, i: int) -> float:
+        """`slow_weight` on the `slow_rows` of `data`, else 1."""
+        if self.slow_weight == 1.0 or data.terms is None:
+            return 1.0
+        slow = slow_rows(data.speed[i:i + 1], data.speed_wps[i:i + 1], data.terms[i:i + 1])[0]
+        return self.slow_weight if slow else 1.0
 
     def aux(self, data: Dataset, i: int) -> torch.Tensor | None:
         """Row `i`'s `aux_targets`, those outside `aux_outputs` set to NaN (not applicable, so not trained)."""
@@ -318,6 +333,16 @@ def end_speed(speed_wps: np.ndarray) -> np.ndarray:
     return np.linalg.norm(speed_wps[..., -1, :] - speed_wps[..., -2, :], axis=-1) / SPEED_WPS_DT_S
 
 
+def slow_rows(speed: np.ndarray, speed_wps: np.ndarray, terms: np.ndarray) -> np.ndarray:
+    """(n,) bool: the rows where the expert brakes with a car close (`TrainConfig.slow_weight`): its speed waypoints
+    (n, 10, 2) end more than SLOW_DROP_M_S under its speed (n,), and the nearest car's gap (`terms` (n, len(TERMS));
+    negative alongside or behind, NaN: no car) is under SLOW_CAR_GAP_M."""
+    gap = np.asarray(terms)[:, TERMS.index("gap_m")]
+    with np.errstate(invalid="ignore"):
+        close = gap < SLOW_CAR_GAP_M
+    return close & (np.asarray(speed) - end_speed(speed_wps) > SLOW_DROP_M_S)
+
+
 def action_buckets(data: Dataset) -> np.ndarray:
     """(n,) str: each row's situation, `reason|hard_brake`, `|brake`, `|steady` or `|accel`: the commentary with its
     numbers masked, and the mean acceleration from the current speed to the speed waypoints' last step."""
@@ -371,7 +396,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     model.train().requires_grad_(True)
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed,
                        text_speed_from_prompt=c.text_speed_from_prompt, reason_weight=c.reason_weight,
-                       aux_outputs=c.aux_outputs)
+                       aux_outputs=c.aux_outputs, slow_weight=c.slow_weight)
     # validation sees the prompts the policy builds
     exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]

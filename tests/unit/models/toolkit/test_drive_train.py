@@ -36,6 +36,7 @@ from bluevla.models.toolkit.drive_train import (
     cpu_has_native_bf16,
     make_dataset,
     sampling_weights,
+    slow_rows,
     train,
 )
 from bluevla.models.types import Frame
@@ -161,6 +162,43 @@ def test_reason_weight_weighs_the_first_word_and_the_reason_in_the_text_loss_onl
     weighted = float(np.mean(np.multiply(ce, w)))
     assert float(b.total) == pytest.approx(b.direct_l1 + b.language_l1 + weighted, rel=1e-5)
     assert weighted > a.text_ce
+
+
+def test_slow_rows_are_the_experts_braking_with_a_car_close():
+    wps = lambda v: np.cumsum(np.full((10, 2), [v * 0.25, 0.0]), axis=0)  # noqa: E731 - speed waypoints at v m/s
+    terms = lambda gap: np.array([gap if k == "gap_m" else np.nan for k in TERMS])  # noqa: E731
+    rows = [(12.0, 9.0, 15.0), (12.0, 9.0, -4.0), (12.0, 11.0, 15.0), (12.0, 9.0, 25.0), (12.0, 9.0, np.nan)]
+    got = slow_rows(np.array([r[0] for r in rows]), np.stack([wps(r[1]) for r in rows]),
+                    np.stack([terms(r[2]) for r in rows]))
+    # brakes by 3 m/s with a car 15 m ahead or alongside: slow; by 1 m/s, a car 25 m away or none: not
+    assert got.tolist() == [True, True, False, False, False]
+
+
+def test_slow_weight_weighs_the_speed_l1_of_the_slow_rows_only():
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    data = toy_dataset(6)
+    speed = data.speed.copy()
+    speed[:3] = np.linalg.norm(data.speed_wps[:3, -1] - data.speed_wps[:3, -2], axis=-1) / 0.25 + 5.0
+    gaps = np.array([10.0, 30.0, np.nan, 10.0, 10.0, 10.0])  # row 0 slow; 1 car too far; 2 no car; 3-5 not braking
+    speed[3:] = np.linalg.norm(data.speed_wps[3:, -1] - data.speed_wps[3:, -2], axis=-1) / 0.25
+    data = dataclasses.replace(data, speed=speed,
+                               terms=np.stack([[g if k == "gap_m" else np.nan for k in TERMS] for g in gaps]))
+    assert slow_rows(data.speed, data.speed_wps, data.terms).tolist() == [True] + [False] * 5
+    heavy = [SampleMaker(model, slow_weight=5.0)(data, i) for i in range(6)]
+    assert [s.speed_weight for s in heavy] == [5.0] + [1.0] * 5
+    assert all(SampleMaker(model)(data, i).speed_weight == 1.0 for i in range(6))
+    with torch.no_grad():
+        a, b = losses(model, [SampleMaker(model)(data, i) for i in range(6)]), losses(model, heavy)
+        _, hidden, sizes = packed_forward(model, heavy[:1])
+    assert (a.direct_l1, a.language_l1, a.text_ce) == (b.direct_l1, b.language_l1, b.text_ce)  # reported unweighted
+    t, n_text = sizes[0]
+    n_q = model.cfg.num_queries
+    extra = 0.0
+    for queries in (hidden[0, t:t + n_q], hidden[0, t + n_q + n_text:t + 2 * n_q + n_text]):  # both modes
+        extra += 4.0 * float(torch.nn.functional.l1_loss(model.action_from_queries(queries)[1], heavy[0].speed_wps))
+    assert float(b.total) - float(a.total) == pytest.approx(extra / 6, rel=1e-4)
+    assert extra > 0
 
 
 def test_aux_targets_read_what_the_experts_reason_rests_on():
