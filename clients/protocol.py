@@ -35,7 +35,7 @@ CONTENT_TYPE_MSGPACK = "application/msgpack"
 MSGPACK_CONTENT_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 MAX_IMAGE_SIDE = 8192  # pixels; anything larger is refused before it reaches the model
 # simulator views a backbone can be trained on (BackboneConfig.camera_view; clients/sim/camera.py renders them)
-CAMERA_VIEWS = ("world", "world_trails", "ego_forward")
+CAMERA_VIEWS = ("world", "world_trails", "world_route", "ego_forward")
 MAX_DEADLINE_MS = 3_600_000.0  # an hour: anything longer is not a deadline for a driving decision
 MAX_ABS_SPEED = 1000.0  # m/s; keeps the prompt's number formatting bounded
 _INT64_MAX = 2**63 - 1

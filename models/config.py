@@ -52,7 +52,7 @@ class BackboneConfig:
     tile_grid: tuple[int, int] = (2, 1)  # (cols, rows) of tiles for `camera_size`; other aspects: see preprocess
     # the simulator view the weights were trained on, so `bluevla sim` sends it (/v1/info; clients/sim/camera.py):
     # world (highway-env's world-aligned render) | world_trails (the same with each car's last 2 s drawn) |
-    # ego_forward (turns with the car, heading to the right)
+    # world_route (the same with the route ahead painted on the road) | ego_forward (turns with the car)
     camera_view: str = "world"
     crop_bottom_fraction: float = 4.8 / 16  # rows cut from the bottom of the camera image
     # JPEG round-trip at this quality for camera frames that do not arrive as JPEG (SimLingo's agent does it with

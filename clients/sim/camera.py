@@ -11,6 +11,11 @@ was trained on):
   cars' speeds, which the expert's following, merging and lane-change decisions use. highway-env's history starts
   empty at the reset (and for a car spawned later); `fill_history` gives such a car the past it would have had at
   its current speed and heading, so the first frames of a route show every car's speed too.
+- `world_route`: the world view with the route the ego is to drive painted on the road, ROUTE_AHEAD_M of it from
+  the ego's station, ROUTE_WIDTH_PX wide in ROUTE_COLOUR, on road and marking pixels only (under the vehicles). The
+  target points give the route as two points in the prompt; painted, the frame shows which lane it goes into and
+  where, and so which car is on it: the nearest car along the route is what the expert's following, its reasons
+  and its distances rest on. A BEV policy's route channel, as top-down driving models draw it.
 - `ego_forward`: the view turns with the car: heading to the right, the ego at EGO_COLUMN of the width, one scale
   for every scenario (FORWARD_M metres ahead of the ego fit in the frame, the distance the expert's commentary
   looks ahead). highway-env cannot rotate its view, so a square canvas centred on the ego, large enough to hold the
@@ -29,6 +34,9 @@ from bluevla.clients.protocol import check_camera_view
 
 EGO_COLUMN = 0.2  # the ego's column, as a fraction of the frame width (ego_forward)
 FORWARD_M = 64.0  # metres of road ahead of the ego in the frame (ego_forward)
+ROUTE_AHEAD_M = 60.0  # world_route: metres of the route painted ahead of the ego (the expert's look-ahead)
+ROUTE_COLOUR = (255, 0, 255)  # world_route: a colour highway-env draws nothing in
+ROUTE_WIDTH_PX = 3
 
 
 @dataclass(frozen=True)
@@ -75,11 +83,53 @@ class Camera:
         if self.view == "world_trails":
             fill_history(env.road, env.config["simulation_frequency"])
 
-    def frame(self, render: np.ndarray, heading: float) -> np.ndarray:
-        """highway-env's render (h, w, 3) → the camera frame (H, W, 3) uint8."""
+    def route_pixels(self, env: Any, route: Any, station: float) -> np.ndarray | None:
+        """world_route: (n, 2) float (column, row) of `route` (clients/sim/route.Route) from `station` to ROUTE_AHEAD_M
+        past it, one point a metre, in the render highway-env just drew of the unwrapped `env`; None in the other
+        views. Call it after `env.render()`: the viewer's window follows the ego at each render."""
+        if self.view != "world_route":
+            return None
+        surface = env.viewer.sim_surface
+        points = np.stack([route.point_at(s) for s in np.arange(station, station + ROUTE_AHEAD_M + 0.5, 1.0)])
+        return (points - np.asarray(surface.origin, dtype=float)) * float(surface.scaling)
+
+    def frame(self, render: np.ndarray, heading: float, route_px: np.ndarray | None = None) -> np.ndarray:
+        """highway-env's render (h, w, 3) → the camera frame (H, W, 3) uint8; `route_px` (`route_pixels`) is painted
+        on (world_route)."""
         if self.world_aligned:
-            return fit_frame(render, self.hw)
+            frame = fit_frame(render, self.hw)
+            if route_px is not None:
+                if frame.shape[:2] != render.shape[:2]:
+                    raise ValueError("camera: the route is painted in render pixels; the render must be the frame size")
+                frame = paint_route(frame, route_px)
+            return frame
         return forward_crop(render, heading, self.hw, EGO_COLUMN)
+
+
+def paint_route(frame: np.ndarray, route_px: np.ndarray, width: int = ROUTE_WIDTH_PX) -> np.ndarray:
+    """A copy of `frame` with the polyline `route_px` ((n, 2) column, row) painted ROUTE_COLOUR, `width` px wide, on
+    its grey and white pixels only (road and markings: highway-env draws vehicles in colour with a dark outline, so
+    the route passes under them)."""
+    h, w = frame.shape[:2]
+    pts = np.asarray(route_px, dtype=float)
+    if len(pts) >= 2:  # a point every 0.5 px along each segment
+        seg = np.diff(pts, axis=0)
+        n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) * 2).astype(int), 1)
+        pts = np.concatenate([p + seg_i * (np.arange(k)[:, None] / k) for p, seg_i, k in zip(pts[:-1], seg, n)]
+                             + [pts[-1:]])
+    r = (width - 1) / 2.0
+    offsets = np.arange(-np.ceil(r), np.ceil(r) + 1)
+    dc, dr = np.meshgrid(offsets, offsets)
+    disc = np.hypot(dc, dr) <= r + 0.25
+    cols = np.rint(pts[:, 0, None] + dc[disc]).astype(int).ravel()
+    rows = np.rint(pts[:, 1, None] + dr[disc]).astype(int).ravel()
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    rows, cols = rows[inside], cols[inside]
+    out = frame.copy()
+    px = out[rows, cols].astype(int)
+    road = (px[:, 0] == px[:, 1]) & (px[:, 1] == px[:, 2]) & (px[:, 0] >= 80)
+    out[rows[road], cols[road]] = ROUTE_COLOUR
+    return out
 
 
 def fill_history(road: Any, simulation_hz: float) -> None:

@@ -162,7 +162,8 @@ def run_episode(env: Any, scenario: Scenario, episode: int, *, seed: int, mode: 
         image = None
         if render or video:
             camera.before_render(u)
-            image = camera.frame(env.render(), heading)
+            rendered = env.render()
+            image = camera.frame(rendered, heading, camera.route_pixels(u, route, monitor.progress.station))
         tps = target_points(route, monitor.progress.station, xy, heading)
         obs = {"image": image if render else None, "speed": speed, "target_points": tps, "mode": mode,
                "route_id": route_id, "frame": frame, "seed": seed, "record": True if record else None,

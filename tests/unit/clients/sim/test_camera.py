@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from bluevla.clients.sim.camera import EGO_COLUMN, FORWARD_M, Camera
+from bluevla.clients.sim.camera import EGO_COLUMN, FORWARD_M, ROUTE_AHEAD_M, ROUTE_COLOUR, Camera, paint_route
 from bluevla.models.config import DRIVE, TINY, BackboneConfig
 
 HW = (192, 384)
@@ -175,3 +175,46 @@ def test_world_trails_fills_the_history_a_car_has_not_yet_recorded():
         finally:
             env.close()
     assert_trail_behind_ego(frames[True], frames[False], scenario, u.vehicle.LENGTH, 6.0)
+
+
+def test_paint_route_paints_road_and_markings_along_the_line_and_never_a_vehicle():
+    frame = np.full((40, 80, 3), 100, np.uint8)  # road grey
+    frame[:, 40] = 255  # a marking across the line
+    frame[15:25, 50:60] = (100, 200, 255)  # a car on it
+    painted = paint_route(frame, np.array([[10.0, 20.0], [70.0, 20.0]]), width=3)
+    changed = np.nonzero((painted != frame).any(axis=2))
+    assert set(changed[0]) == {19, 20, 21}  # 3 px wide about row 20
+    assert changed[1].min() == 9 and changed[1].max() == 71  # round caps, 1 px past each end
+    assert (painted[changed] == ROUTE_COLOUR).all()
+    assert (painted[15:25, 50:60] == (100, 200, 255)).all()  # the car is untouched: the route passes under it
+    assert (painted[20, 40] == ROUTE_COLOUR).all()  # the marking is painted over
+    assert (painted == frame).all(axis=2)[:, :9].all()  # nothing before the line's start
+
+
+def test_world_route_paints_the_route_ahead_of_the_ego_in_its_lane():
+    """A real highway render of a lone ego: the route (its start lane, straight on) is painted from the ego's
+    position along its lane's row for ROUTE_AHEAD_M (or to the frame's edge), and the world view paints nothing."""
+    pytest.importorskip("highway_env")
+    from bluevla.clients.sim.scenarios import SCENARIOS, env_config, make_env
+
+    scenario = SCENARIOS["highway"]
+    env = make_env(scenario, env_config(scenario, 0, HW, duration_s=1e6, camera_view="world_route"))
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        u.road.vehicles[:] = [u.vehicle]
+        plan = scenario.plan(u, 0)
+        rendered = env.render()
+        station = plan.route.project(u.vehicle.position)[0]
+        cam = Camera(HW, "world_route")
+        frame = cam.frame(rendered, u.vehicle.heading, cam.route_pixels(u, plan.route, station))
+        assert Camera(HW, "world").route_pixels(u, plan.route, station) is None
+        ego_col, ego_row = (u.vehicle.position - u.viewer.sim_surface.origin) * u.viewer.sim_surface.scaling
+        scaling, half = u.viewer.sim_surface.scaling, u.vehicle.LENGTH / 2
+    finally:
+        env.close()
+    rows, cols = np.nonzero((frame != rendered).any(axis=2))
+    assert (frame[rows, cols] == ROUTE_COLOUR).all()
+    assert np.abs(rows + 0.5 - ego_row).max() <= 2.5  # along the ego's lane
+    assert cols.min() == pytest.approx(ego_col + half * scaling, abs=2)  # from the ego's front: under its body
+    assert cols.max() == pytest.approx(min(ego_col + ROUTE_AHEAD_M * scaling, HW[1] - 1), abs=2)
