@@ -86,11 +86,13 @@ class Camera:
     def route_pixels(self, env: Any, route: Any, station: float) -> np.ndarray | None:
         """world_route: (n, 2) float (column, row) of `route` (clients/sim/route.Route) from `station` to ROUTE_AHEAD_M
         past it, one point a metre, in the render highway-env just drew of the unwrapped `env`; None in the other
-        views. Call it after `env.render()`: the viewer's window follows the ego at each render."""
+        views (the route ends at its goal). Call it after `env.render()`: the viewer's window follows the ego at each
+        render."""
         if self.view != "world_route":
             return None
         surface = env.viewer.sim_surface
-        points = np.stack([route.point_at(s) for s in np.arange(station, station + ROUTE_AHEAD_M + 0.5, 1.0)])
+        ahead = np.clip(np.arange(station, station + ROUTE_AHEAD_M + 0.5, 1.0), 0.0, route.length)  # none past the goal
+        points = np.stack([np.interp(ahead, route.stations, route.points[:, k]) for k in (0, 1)], axis=1)
         return (points - np.asarray(surface.origin, dtype=float)) * float(surface.scaling)
 
     def frame(self, render: np.ndarray, heading: float, route_px: np.ndarray | None = None) -> np.ndarray:
@@ -112,11 +114,10 @@ def paint_route(frame: np.ndarray, route_px: np.ndarray, width: int = ROUTE_WIDT
     the route passes under them)."""
     h, w = frame.shape[:2]
     pts = np.asarray(route_px, dtype=float)
-    if len(pts) >= 2:  # a point every 0.5 px along each segment
-        seg = np.diff(pts, axis=0)
-        n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) * 2).astype(int), 1)
-        pts = np.concatenate([p + seg_i * (np.arange(k)[:, None] / k) for p, seg_i, k in zip(pts[:-1], seg, n)]
-                             + [pts[-1:]])
+    if len(pts) >= 2:  # a point every 0.5 px along the line, and its end
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        t = np.append(np.arange(0.0, along[-1], 0.5), along[-1])
+        pts = np.stack([np.interp(t, along, pts[:, k]) for k in (0, 1)], axis=1)
     r = (width - 1) / 2.0
     offsets = np.arange(-np.ceil(r), np.ceil(r) + 1)
     dc, dr = np.meshgrid(offsets, offsets)
