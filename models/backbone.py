@@ -63,6 +63,9 @@ def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
     )
 
 
+SPEED_MLP_HIDDEN = 64  # query_speed's MLP: 1 → 64 → ReLU → d
+SPEED_SCALE_M_S = 10.0  # its input is the speed over this
+
 class SimLingoBackbone(nn.Module):
     """All weights of one backbone. Stages (vision, prefill, decoding) are methods over plain tensors."""
 
@@ -87,7 +90,19 @@ class SimLingoBackbone(nn.Module):
         self.path_head = nn.Sequential(
             nn.Linear(d, 512), nn.SiLU(), nn.Linear(512, 256), nn.SiLU(), nn.Linear(256, 2, bias=out_bias))
         self.speed_head = nn.Sequential(nn.Linear(d, 256), nn.SiLU(), nn.Linear(256, 2, bias=out_bias))
+        if cfg.query_speed:
+            self.speed_mlp = nn.Sequential(nn.Linear(1, SPEED_MLP_HIDDEN), nn.ReLU(), nn.Linear(SPEED_MLP_HIDDEN, d))
+            nn.init.zeros_(self.speed_mlp[2].weight)  # adds nothing until trained: grown weights act as before
+            nn.init.zeros_(self.speed_mlp[2].bias)
         self.eval().requires_grad_(False)
+
+    def query_embeddings(self, speed: torch.Tensor | None = None) -> torch.Tensor:
+        """(30, d) the action queries of a frame: the learnt ones, plus (`query_speed`) the MLP of its speed (m/s)."""
+        if not self.cfg.query_speed:
+            return self.action_queries
+        if speed is None:
+            raise ValueError(f"{self.cfg.name}: its config has query_speed, so the action queries need the speed")
+        return self.action_queries + self.speed_mlp((speed / SPEED_SCALE_M_S).reshape(1, 1).to(self.dtype))
 
     @property
     def device(self) -> torch.device:
@@ -173,6 +188,22 @@ def load_backbone_dir(directory: str | Path) -> SimLingoBackbone:
     model.vlm.tie_weights()
     model.source_dir = directory  # where it came from: a default gate shipped beside the weights is found here
     return model.eval().requires_grad_(False)
+
+
+def with_query_speed(model: SimLingoBackbone) -> SimLingoBackbone:
+    """A copy of `model` grown by `query_speed`'s MLP (its output layer zero: the same actions and text until it is
+    trained), for going on from weights trained without it."""
+    import dataclasses
+
+    if model.cfg.query_speed:
+        return model
+    grown = SimLingoBackbone(dataclasses.replace(model.cfg, query_speed=True), model.tokenizer)
+    missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("speed_mlp.") for k in missing):
+        raise ValueError(f"with_query_speed: state dicts differ beyond speed_mlp ({missing[:3]}, {unexpected[:3]})")
+    grown.vlm.tie_weights()
+    grown.source_dir = model.source_dir
+    return grown.to(model.dtype).eval().requires_grad_(False)
 
 
 def load_simlingo(src: str | Path, base: str | Path | None = None) -> SimLingoBackbone:

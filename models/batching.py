@@ -167,7 +167,7 @@ class DecodeBatch:
     def _finish(self, row: Row, own: DynamicCache) -> None:
         """The action queries after the row's text, on its own unpadded cache: the one-frame path's last pass."""
         row.run.clock.lap("decode_language")
-        query_hidden = queries_after(self.model, self.model.embed_token(row.token), own)
+        query_hidden = queries_after(self.model, self.model.embed_token(row.token), own, row.run.prefill.queries)
         row.run.generation = Generation(row.stream.ids, row.stream.text, query_hidden, row.times)
 
     @torch.inference_mode()

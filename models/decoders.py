@@ -72,7 +72,7 @@ def generate_cached(
         token = _greedy(model, h[-1])
     raise_if_cancelled(cancelled)
     # The last chosen token is not in the cache yet: it goes in with the queries.
-    query_hidden = queries_after(model, model.embed_token(token), cache)
+    query_hidden = queries_after(model, model.embed_token(token), cache, prefill.queries)
     return Generation(stream.ids, stream.text, query_hidden, times)
 
 
@@ -96,5 +96,5 @@ def generate_reference(
         seq = torch.cat([seq, model.embed_token(token)])
         if token == model.eos_token_id or len(stream.ids) >= max_new_tokens:
             break
-    query_hidden = queries_after(model, seq, None)  # (30, d) from one more full pass
+    query_hidden = queries_after(model, seq, None, prefill.queries)  # (30, d) from one more full pass
     return Generation(stream.ids, stream.text, query_hidden, times)

@@ -57,6 +57,7 @@ class PromptInputs:
     pixels: torch.Tensor  # (n_tiles, 3, tile, tile) normalised
     ids: torch.Tensor  # (t,) prompt token ids with the image tokens expanded
     target_points: torch.Tensor  # (2, 2) ego frame metres
+    speed: torch.Tensor  # () m/s, for a backbone with `query_speed`
 
 
 @dataclass
@@ -160,7 +161,8 @@ class Policy:
             try:
                 raise_if_cancelled(cancelled[i])
                 embeds = prompt_embeddings(self.model, inputs[i].ids, image_tokens[i], inputs[i].target_points)
-                prefill = self._prefill(embeds, queries=frames[i].mode != "language")
+                prefill = self._prefill(embeds, queries=frames[i].mode != "language",
+                                        query_embeds=self.model.query_embeddings(inputs[i].speed))
                 hidden = prefill.hidden.float().cpu().numpy().copy()  # (d,)
                 clock.lap("prefill")
                 frame = frames[i]
@@ -220,15 +222,17 @@ class Policy:
             pixels=torch.from_numpy(tiles.pixels).to(device, dtype),
             ids=self.prompts.ids(frame.speed, len(tiles.pixels) * cfg.tokens_per_tile).to(device),
             target_points=torch.from_numpy(frame.target_points).to(device, dtype),
+            speed=torch.tensor(float(frame.speed), device=device, dtype=dtype),
         )
 
     def _embed(self, inputs: PromptInputs) -> torch.Tensor:  # the reference's second vision pass
         image_tokens = self.model.image_features(inputs.pixels)  # (n_tiles · 256, d)
         return prompt_embeddings(self.model, inputs.ids, image_tokens, inputs.target_points)
 
-    def _prefill(self, embeds: torch.Tensor, *, queries: bool) -> Prefill:
-        """`queries=False`: the frame takes language whatever the gate says, so its direct action is never used."""
-        return fused_prefill(self.model, embeds, queries=queries)
+    def _prefill(self, embeds: torch.Tensor, *, queries: bool, query_embeds: torch.Tensor | None = None) -> Prefill:
+        """`queries=False`: the frame takes language whatever the gate says, so its direct action is never used.
+        `query_embeds`: the frame's action queries (backbone.query_embeddings)."""
+        return fused_prefill(self.model, embeds, queries=queries, query_embeds=query_embeds)
 
     def _generate(self, prefill: Prefill, *, on_token: OnToken | None,
                   cancelled: Callable[[], bool] | None) -> Generation:

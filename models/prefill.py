@@ -21,6 +21,7 @@ class Prefill:
     query_hidden: torch.Tensor | None  # (30, d) outputs at the action queries (fused, unless a text must come first)
     cache: DynamicCache | None  # KV cache over [prompt ; queries] (fused only; the prompt alone without queries)
     prompt_embeds: torch.Tensor  # (T, d)
+    queries: torch.Tensor  # (30, d) the frame's action-query embeddings (backbone.query_embeddings)
 
 
 def forward(model, embeds: torch.Tensor, cache: DynamicCache | None = None) -> torch.Tensor:
@@ -29,18 +30,22 @@ def forward(model, embeds: torch.Tensor, cache: DynamicCache | None = None) -> t
     return out.last_hidden_state[0]
 
 
-def fused_prefill(model, prompt_embeds: torch.Tensor, *, queries: bool = True) -> Prefill:
+def fused_prefill(model, prompt_embeds: torch.Tensor, *, queries: bool = True,
+                  query_embeds: torch.Tensor | None = None) -> Prefill:
     """One pass over [prompt ; 30 action queries] that keeps the KV cache: the gate's hidden state and the direct
     action at once. `queries=False` (a frame that will take language whatever the gate says) leaves the queries
-    out: they would be cropped from the cache unused, and the action comes after the text."""
+    out: they would be cropped from the cache unused, and the action comes after the text. `query_embeds`: the
+    frame's action queries (None: the learnt ones, for a backbone without `query_speed`)."""
     n_prompt = prompt_embeds.shape[0]
+    q = (model.action_queries if query_embeds is None else query_embeds).to(prompt_embeds.dtype)
     cache = DynamicCache(config=model.language_model.config)
     if not queries:
         h = forward(model, prompt_embeds, cache)  # (T, d)
-        return Prefill(hidden=h[-1], query_hidden=None, cache=cache, prompt_embeds=prompt_embeds)
-    x = torch.cat([prompt_embeds, model.action_queries.to(prompt_embeds.dtype)])  # (T + 30, d)
+        return Prefill(hidden=h[-1], query_hidden=None, cache=cache, prompt_embeds=prompt_embeds, queries=q)
+    x = torch.cat([prompt_embeds, q])  # (T + 30, d)
     h = forward(model, x, cache)  # (T + 30, d)
-    return Prefill(hidden=h[n_prompt - 1], query_hidden=h[n_prompt:], cache=cache, prompt_embeds=prompt_embeds)
+    return Prefill(hidden=h[n_prompt - 1], query_hidden=h[n_prompt:], cache=cache, prompt_embeds=prompt_embeds,
+                   queries=q)
 
 
 def prompt_cache(model, prefill: Prefill) -> DynamicCache:
@@ -51,13 +56,17 @@ def prompt_cache(model, prefill: Prefill) -> DynamicCache:
     return prefill.cache
 
 
-def reference_prefill(model, prompt_embeds: torch.Tensor) -> Prefill:
+def reference_prefill(model, prompt_embeds: torch.Tensor, query_embeds: torch.Tensor | None = None) -> Prefill:
     """The reference: a prompt-only pass, no cache kept; the action needs a pass of its own."""
     h = forward(model, prompt_embeds)  # (T, d)
-    return Prefill(hidden=h[-1], query_hidden=None, cache=None, prompt_embeds=prompt_embeds)
+    q = (model.action_queries if query_embeds is None else query_embeds).to(prompt_embeds.dtype)
+    return Prefill(hidden=h[-1], query_hidden=None, cache=None, prompt_embeds=prompt_embeds, queries=q)
 
 
-def queries_after(model, embeds: torch.Tensor, cache: DynamicCache | None) -> torch.Tensor:
-    """Outputs (30, d) at the action queries appended after `embeds` (the not-yet-cached tail, or all)."""
-    x = torch.cat([embeds, model.action_queries.to(embeds.dtype)])
+def queries_after(model, embeds: torch.Tensor, cache: DynamicCache | None,
+                  query_embeds: torch.Tensor | None = None) -> torch.Tensor:
+    """Outputs (30, d) at the action queries (`query_embeds`, or the learnt ones) appended after `embeds` (the
+    not-yet-cached tail, or all)."""
+    q = model.action_queries if query_embeds is None else query_embeds
+    x = torch.cat([embeds, q.to(embeds.dtype)])
     return forward(model, x, cache)[-model.cfg.num_queries :]

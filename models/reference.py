@@ -21,8 +21,8 @@ from bluevla.models.types import OnToken
 class ReferencePolicy(Policy):
     strategy = "reference"
 
-    def _prefill(self, embeds: torch.Tensor, *, queries: bool) -> Prefill:
-        return reference_prefill(self.model, embeds)  # never has the queries: the action needs its own pass
+    def _prefill(self, embeds: torch.Tensor, *, queries: bool, query_embeds: torch.Tensor | None = None) -> Prefill:
+        return reference_prefill(self.model, embeds, query_embeds)  # no queries run: the action needs its own pass
 
     def _generate(self, prefill: Prefill, *, on_token: OnToken | None,
                   cancelled: Callable[[], bool] | None) -> Generation:
@@ -31,4 +31,4 @@ class ReferencePolicy(Policy):
 
     def _direct_queries(self, prefill: Prefill, inputs: PromptInputs) -> torch.Tensor:
         again = self._embed(inputs)  # the image through the vision tower a second time
-        return queries_after(self.model, again, None)  # (30, d)
+        return queries_after(self.model, again, None, prefill.queries)  # (30, d)

@@ -38,6 +38,7 @@ class Sample:
     text_weights: torch.Tensor | None = None  # (L,) cross-entropy weight per commentary token (None: all 1)
     aux: torch.Tensor | None = None  # (5,) drive_train.aux_targets, NaN where one does not apply (None: no terms)
     speed_weight: float = 1.0  # weight of this row's speed-waypoint L1 in the total (drive_train.slow_rows)
+    speed: float = 0.0  # m/s, the number a backbone with `query_speed` reads (TrainConfig.speed_input_noise)
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ def layout(t: int, n_q: int, n_text: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _row_embeddings(model, s: Sample, image_tokens: torch.Tensor) -> torch.Tensor:
     prompt = prompt_embeddings(model, s.prompt_ids, image_tokens, s.target_points)  # (T, d)
-    queries = model.action_queries.to(prompt.dtype)
+    queries = model.query_embeddings(torch.tensor(s.speed)).to(prompt.dtype)
     return torch.cat([prompt, queries, model.embed_tokens(s.text_ids), queries])
 
 

@@ -63,13 +63,17 @@ def _expert(name: str):
     return SHIPPED_LABELS if name == "shipped" else ExpertConfig()
 
 
-def _config(name: str, camera_view: str | None, vision_layers: int | None = None):
-    """The preset, in `camera_view` and with a vision tower `vision_layers` deep when those are given."""
+def _config(name: str, camera_view: str | None, vision_layers: int | None = None,
+            query_speed: bool = False):
+    """The preset, in `camera_view`, with a vision tower `vision_layers` deep and the speed in the action queries
+    when those are given."""
     import dataclasses
 
     from bluevla.models.config import preset
 
     cfg = preset(name)
+    if query_speed:
+        cfg = dataclasses.replace(cfg, query_speed=True)
     if vision_layers is not None:
         cfg = dataclasses.replace(cfg, vision=dataclasses.replace(cfg.vision, num_layers=vision_layers))
     return cfg if camera_view is None else dataclasses.replace(cfg, camera_view=camera_view)
@@ -115,6 +119,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--vision-layers", dest="vision_layers", type=_at_least_one, metavar="N",
                    help="a vision tower N layers deep instead of the preset's (the written config says so; with "
                         "--init it must match that directory's)")
+    t.add_argument("--query-speed", dest="query_speed", action="store_true",
+                   help="the action queries carry the ego's speed as a number (BackboneConfig.query_speed); with "
+                        "--init from weights without it, they are grown by its MLP, zero at first")
+    t.add_argument("--speed-input-noise", dest="speed_input_noise", type=float, default=0.0, metavar="M_S",
+                   help="std (m/s) of noise on that number in training (TrainConfig.speed_input_noise) [0]")
     t.add_argument("--steps", type=int, default=200)
     t.add_argument("--warmup", type=int, default=20, help="linear warm-up steps [20]")
     t.add_argument("--batch-size", dest="batch_size", type=int, default=8)
@@ -226,8 +235,8 @@ def _train(args: argparse.Namespace) -> int:
                     path_weight=args.path_weight, text_weight=args.text_weight,
                     text_speed_from_prompt=args.text_speed_from_prompt, reason_weight=args.reason_weight,
                     aux_weight=args.aux_weight, aux_outputs=args.aux_outputs, aux_until=args.aux_until,
-                    slow_weight=args.slow_weight)
-    cfg = _config(args.backbone, args.camera_view, args.vision_layers)
+                    slow_weight=args.slow_weight, speed_input_noise=args.speed_input_noise)
+    cfg = _config(args.backbone, args.camera_view, args.vision_layers, args.query_speed)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)
     return _print_summary(summary)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from bluevla.clients.sim.expert import TERMS
-from bluevla.models.backbone import SimLingoBackbone, build_backbone
+from bluevla.models.backbone import SimLingoBackbone, build_backbone, with_query_speed
 from bluevla.models.config import BackboneConfig
 from bluevla.models.preprocess import preprocess
 from bluevla.models.prompt import PromptBuilder
@@ -98,6 +98,9 @@ class TrainConfig:
     # failures are collisions at its lane changes, where the model drives 1-2 m/s faster than the expert beside the
     # car it should let by (docs/drive_model.md); those rows are 5.8 % of the exit's. 1: every row weighs the same.
     slow_weight: float = 1.0
+    # Std (m/s) of Gaussian noise on the speed a backbone with `query_speed` reads as a number (clipped at 0; its
+    # own seeded stream; validation reads the exact speed). The prompt's text keeps `prompt_speed_noise`.
+    speed_input_noise: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -157,7 +160,7 @@ class SampleMaker:
 
     def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
                  seed: int = 0, text_speed_from_prompt: bool = False, reason_weight: float = 1.0,
-                 aux_outputs: str = "all", slow_weight: float = 1.0):
+                 aux_outputs: str = "all", slow_weight: float = 1.0, speed_input_noise: float = 0.0):
         if aux_outputs not in AUX_OUTPUT_SETS:
             raise ValueError(f"aux_outputs: {aux_outputs!r} is not one of {', '.join(AUX_OUTPUT_SETS)}")
         self.model, self.cfg = model, model.cfg
@@ -170,6 +173,8 @@ class SampleMaker:
         self.speed_noise, self.speed_noise_rel = speed_noise, speed_noise_rel
         self.text_speed_from_prompt = text_speed_from_prompt  # `TrainConfig.text_speed_from_prompt`
         self._rng = np.random.default_rng([seed, 1])  # its own stream: the batch order's stays unchanged
+        self.speed_input_noise = speed_input_noise  # `TrainConfig.speed_input_noise`
+        self._input_rng = np.random.default_rng([seed, 2])
 
     @property
     def noisy(self) -> bool:
@@ -181,6 +186,12 @@ class SampleMaker:
             return speed
         std = self.speed_noise + self.speed_noise_rel * speed
         return max(0.0, speed + float(self._rng.normal(0.0, std)))
+
+    def input_speed(self, speed: float) -> float:
+        """The number a `query_speed` backbone reads: the true speed, blurred by `speed_input_noise`."""
+        if not self.speed_input_noise:
+            return speed
+        return max(0.0, speed + float(self._input_rng.normal(0.0, self.speed_input_noise)))
 
     def text_ids(self, text: str) -> torch.Tensor:
         return self._text(text)[0]
@@ -226,6 +237,7 @@ class SampleMaker:
             text_weights=self.text_weights(text),
             aux=self.aux(data, i),
             speed_weight=self.speed_weight(data, i),
+            speed=self.input_speed(float(data.speed[i])),
         )
 
     def speed_weight(self, data: Dataset, i: int) -> float:
@@ -390,13 +402,16 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     from tqdm import tqdm
 
     torch.manual_seed(c.seed)
+    if init is not None and cfg.query_speed and not init.cfg.query_speed:
+        init = with_query_speed(init)  # the same function until the speed's MLP is trained
     if init is not None and init.cfg.to_json() != dataclasses.replace(cfg, seed=init.cfg.seed).to_json():
         raise ValueError(f"init: its config ({init.cfg.name}) differs from the preset being trained ({cfg.name})")
     model = init if init is not None else build_backbone(dataclasses.replace(cfg, seed=c.seed))
     model.train().requires_grad_(True)
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed,
                        text_speed_from_prompt=c.text_speed_from_prompt, reason_weight=c.reason_weight,
-                       aux_outputs=c.aux_outputs, slow_weight=c.slow_weight)
+                       aux_outputs=c.aux_outputs, slow_weight=c.slow_weight,
+                       speed_input_noise=c.speed_input_noise)
     # validation sees the prompts the policy builds
     exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]

@@ -199,3 +199,32 @@ def test_cuda_policy_decides_like_the_cpu_one(tiny_policy, frame):
     # greedy text may part ways where two logits tie within GPU rounding; the branch itself must run
     spoken = gpu.infer(as_frame(frame, "language"))
     assert spoken.language and spoken.generated_tokens == gpu.max_new_tokens and spoken.route.shape == (20, 2)
+
+
+def test_a_backbone_with_the_speed_in_its_queries_decides_alike_in_every_path(tiny_policy, frame):
+    """`query_speed`: the frame's queries carry its speed through the fused prefill, the reference's passes, the
+    language action after the text and the batched decode alike."""
+    from bluevla.models.backbone import with_query_speed
+    from bluevla.models.policy import Policy
+    from bluevla.models.reference import ReferencePolicy
+
+    model = with_query_speed(tiny_policy.model)
+    torch.manual_seed(0)
+    torch.nn.init.normal_(model.speed_mlp[2].weight, std=0.5)  # as if trained: the speed now moves the action
+    fused, reference = (cls(model, tiny_policy.gate, max_new_tokens=6) for cls in (Policy, ReferencePolicy))
+    slow, fast = (Frame(frame.image, v, frame.target_points, mode="direct") for v in (3.0, 25.0))
+    assert np.abs(fused.infer(slow).speed_wps - fused.infer(fast).speed_wps).max() > 1e-3
+    for f in (slow, Frame(fast.image, fast.speed, fast.target_points, mode="language")):
+        a, b = fused.infer(f), reference.infer(f)
+        np.testing.assert_allclose(a.route, b.route, atol=1e-4)
+        np.testing.assert_allclose(a.speed_wps, b.speed_wps, atol=1e-4)
+    frames = [Frame(frame.image, v, frame.target_points, mode="language") for v in (3.0, 25.0)]
+    alone = [fused.infer(f) for f in frames]
+    runs = fused.begin(frames)
+    batch = fused.decode_batch()
+    for run in runs:
+        batch.add(run)
+    while batch.rows:
+        batch.step()
+    for run, ref in zip(runs, alone):
+        np.testing.assert_allclose(fused.finish(run).speed_wps, ref.speed_wps, atol=1e-5)

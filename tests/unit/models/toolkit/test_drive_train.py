@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from bluevla.clients.sim.expert import TERMS, ExpertConfig
-from bluevla.models.backbone import build_backbone, load_backbone_dir
+from bluevla.models.backbone import build_backbone, load_backbone_dir, save_backbone, with_query_speed
 from bluevla.models.config import DRIVE, LanguageConfig, VisionConfig
 from bluevla.models.default_gate import _NoGate
 from bluevla.models.policy import Policy
@@ -34,6 +34,7 @@ from bluevla.models.toolkit.drive_train import (
     aux_weight_at,
     batch_order,
     cpu_has_native_bf16,
+    end_speed,
     make_dataset,
     sampling_weights,
     slow_rows,
@@ -308,6 +309,40 @@ def test_a_few_steps_make_every_loss_fall():
     assert val["language_l1"] < 0.5 * first["language_l1"]
     assert val["text_ce"] < 0.7 * first["text_ce"]
 
+
+
+def test_queries_with_the_speed_grow_weights_unchanged_and_learn_the_speed_the_noisy_prompt_hides(tmp_path):
+    data = toy_dataset(32, seed=3)  # the speed targets follow the ego's speed, which no image shows
+    data.speed_wps[:] = np.cumsum(np.ones((32, 10, 2)) * [1.0, 0.0] * (data.speed[:, None, None] / 10.0), 1)
+    config = TrainConfig(steps=4, batch_size=8, lr=3e-3, warmup_steps=1, seed=0, bf16_autocast=False,
+                         balance_scenarios=False, prompt_speed_noise=30.0)
+    plain, _ = train(SMALL, data, config, progress=False)
+    grown = with_query_speed(plain)
+    assert grown.cfg.query_speed and not plain.cfg.query_speed
+    frame = Frame(data.images[0], float(data.speed[0]), data.target_points[0], mode="direct")
+    a, b = (Policy(m, _NoGate()).infer(frame) for m in (plain, grown))
+    np.testing.assert_array_equal(a.speed_wps, b.speed_wps)  # the new MLP adds nothing until trained
+    with pytest.raises(ValueError, match="speed"):
+        grown.query_embeddings()
+
+    def spread(model) -> float:  # how far apart the end speeds at 5 and 25 m/s land, same image
+        policy = Policy(model, _NoGate())
+        low, high = (end_speed(policy.infer(Frame(data.images[0], v, data.target_points[0], mode="direct")).speed_wps)
+                     for v in (5.0, 25.0))
+        return float(high - low)
+
+    longer = dataclasses.replace(config, steps=40)
+    without, _ = train(SMALL, data, longer, progress=False, init=plain)
+    with_it, summary = train(dataclasses.replace(SMALL, query_speed=True), data, longer, progress=False,
+                             init=with_query_speed(plain), val=data)
+    assert spread(with_it) > 5.0 and spread(with_it) > 3 * abs(spread(without))  # the targets: 8 m/s apart
+    save_backbone(with_it, tmp_path / "b")
+    again = load_backbone_dir(tmp_path / "b")
+    assert again.cfg.query_speed and spread(again) == pytest.approx(spread(with_it), abs=1e-4)
+    noisy, twin = (SampleMaker(with_it, speed_input_noise=2.0, seed=5) for _ in range(2))
+    draws = [noisy(data, i).speed for i in range(8)]
+    assert draws == [twin(data, i).speed for i in range(8)] and draws != [float(v) for v in data.speed[:8]]
+    assert [SampleMaker(with_it)(data, i).speed for i in range(8)] == [float(v) for v in data.speed[:8]]
 
 def test_shards_load_back_without_pickle_and_stuck_frames_are_dropped(tmp_path):
     data = toy_dataset(6)
