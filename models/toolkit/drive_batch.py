@@ -117,12 +117,21 @@ def aux_loss(head: torch.nn.Module, last: torch.Tensor, targets: torch.Tensor) -
     return present + (l1.mean() if l1.numel() else out.sum() * 0.0)
 
 
+def overspeed_l1(speed_wps: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The speed waypoints' L1 (n, 2) counted only where a predicted waypoint lies farther from the ego than the
+    expert's (the plan faster than the expert's there), over all n waypoints as `F.l1_loss` averages."""
+    ahead = speed_wps.norm(dim=-1) > target.norm(dim=-1)  # (n,)
+    return ((speed_wps - target).abs().mean(-1) * ahead).mean()
+
+
 def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0,
-           aux_head: torch.nn.Module | None = None, aux_weight: float = 0.0) -> Losses:
+           aux_head: torch.nn.Module | None = None, aux_weight: float = 0.0,
+           overspeed_weight: float = 1.0) -> Losses:
     """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens. `path_weight`
     scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs), as each
     sample's `speed_weight` scales its speed waypoints' L1. `aux_head`: plus `aux_weight` x `aux_loss` on the
-    rows that have auxiliary targets."""
+    rows that have auxiliary targets. `overspeed_weight`: a speed waypoint ahead of the expert's weighs this much
+    in the total instead of 1 (TrainConfig.overspeed_weight)."""
     _, hidden, sizes = packed_forward(model, samples)
     n_q = model.cfg.num_queries
     l1_direct, l1_lang, l1_routes, extra_speed, logits_all, targets_all = [], [], [], [], [], []
@@ -135,6 +144,8 @@ def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: 
             l1_routes.append(l1_route)
             if s.speed_weight != 1.0:
                 extra_speed.append((s.speed_weight - 1.0) * l1_speed)
+            if overspeed_weight != 1.0:
+                extra_speed.append((overspeed_weight - 1.0) * overspeed_l1(speed_wps, s.speed_wps))
         logits_all.append(commentary_logits(model, h, t, n_text))
         targets_all.append(s.text_ids)
     logits, targets = torch.cat(logits_all), torch.cat(targets_all)

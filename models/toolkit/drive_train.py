@@ -101,6 +101,11 @@ class TrainConfig:
     # Std (m/s) of Gaussian noise on the speed a backbone with `query_speed` reads as a number (clipped at 0; its
     # own seeded stream; validation reads the exact speed). The prompt's text keeps `prompt_speed_noise`.
     speed_input_noise: float = 0.0
+    # Weight of a speed waypoint's L1 where it lies ahead of the expert's (the plan faster than the expert's), 1
+    # elsewhere: the L1's median becomes a lower quantile, the cautious side of what the frame leaves uncertain (at
+    # 3, the 25th percentile). The exit's crashes are plans 1.5-2.5 m/s faster than the expert's beside the car to
+    # let by (reports/exit_crashes.json). 1: symmetric.
+    overspeed_weight: float = 1.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -438,6 +443,7 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             batch = order[step * c.batch_size:(step + 1) * c.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight,
+                              overspeed_weight=c.overspeed_weight,
                               path_weight=c.path_weight, aux_head=head, aux_weight=aux_weight_at(step, c))
             opt.zero_grad(set_to_none=True)
             loss.total.backward()

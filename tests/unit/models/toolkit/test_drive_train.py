@@ -19,7 +19,7 @@ from bluevla.models.policy import Policy
 from bluevla.models.prefill import forward, fused_prefill, queries_after
 from bluevla.models.prompt import PromptBuilder
 from bluevla.models.tokenizer import EOS
-from bluevla.models.toolkit.drive_batch import aux_loss, layout, losses, packed_forward
+from bluevla.models.toolkit.drive_batch import aux_loss, layout, losses, overspeed_l1, packed_forward
 from bluevla.models.toolkit.drive_data import EVAL_SEED_FLOOR, ModelDriven, load_shards, token_kind, weights_sha256
 from bluevla.models.toolkit.drive_eval import _by_scenario, teacher_forced_by_kind, template, token_accuracy
 from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE, DaggerRound, Finetune, Recipe, _collected, reproduce
@@ -201,6 +201,22 @@ def test_slow_weight_weighs_the_speed_l1_of_the_slow_rows_only():
     assert float(b.total) - float(a.total) == pytest.approx(extra / 6, rel=1e-4)
     assert extra > 0
 
+
+
+def test_overspeed_weight_counts_the_speed_waypoints_ahead_of_the_experts_only():
+    target = torch.tensor(np.cumsum(np.full((10, 2), [2.0, 0.0]), axis=0), dtype=torch.float32)  # 8 m/s
+    faster, slower = target * 1.5, target * 0.5
+    assert float(overspeed_l1(slower, target)) == 0.0
+    assert float(overspeed_l1(faster, target)) == pytest.approx(float(torch.nn.functional.l1_loss(faster, target)))
+    mixed = torch.cat([faster[:5], slower[5:]])  # ahead over the first half only
+    assert float(overspeed_l1(mixed, target)) == pytest.approx(float((faster - target)[:5].abs().mean(-1).sum()) / 10)
+    torch.manual_seed(0)
+    model = build_backbone(SMALL)
+    samples = [SampleMaker(model)(toy_dataset(4), i) for i in range(4)]
+    with torch.no_grad():
+        a, b = losses(model, samples), losses(model, samples, overspeed_weight=3.0)
+    assert (a.direct_l1, a.language_l1) == (b.direct_l1, b.language_l1)  # reported unweighted
+    assert float(b.total) > float(a.total)  # the untrained model's plans run ahead somewhere: they weigh more
 
 def test_aux_targets_read_what_the_experts_reason_rests_on():
     def terms(**kw):
