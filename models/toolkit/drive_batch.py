@@ -39,6 +39,7 @@ class Sample:
     aux: torch.Tensor | None = None  # (5,) drive_train.aux_targets, NaN where one does not apply (None: no terms)
     speed_weight: float = 1.0  # weight of this row's speed-waypoint L1 in the total (drive_train.slow_rows)
     speed: float = 0.0  # m/s, the number a backbone with `query_speed` reads (TrainConfig.speed_input_noise)
+    overspeed_weight: float = 1.0  # weight of its speed waypoints planned ahead of the expert's (overspeed_l1)
 
 
 @dataclass(frozen=True)
@@ -125,13 +126,12 @@ def overspeed_l1(speed_wps: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: float = 1.0,
-           aux_head: torch.nn.Module | None = None, aux_weight: float = 0.0,
-           overspeed_weight: float = 1.0) -> Losses:
+           aux_head: torch.nn.Module | None = None, aux_weight: float = 0.0) -> Losses:
     """L1 on route and speed waypoints for both modes, plus cross-entropy on the commentary tokens. `path_weight`
     scales the route's L1 in the total only (the reported L1s stay unweighted, comparable between runs), as each
     sample's `speed_weight` scales its speed waypoints' L1. `aux_head`: plus `aux_weight` x `aux_loss` on the
-    rows that have auxiliary targets. `overspeed_weight`: a speed waypoint ahead of the expert's weighs this much
-    in the total instead of 1 (TrainConfig.overspeed_weight)."""
+    rows that have auxiliary targets. A sample's `overspeed_weight`: its speed waypoints ahead of the expert's weigh
+    this much in the total instead of 1 (TrainConfig.overspeed_weight)."""
     _, hidden, sizes = packed_forward(model, samples)
     n_q = model.cfg.num_queries
     l1_direct, l1_lang, l1_routes, extra_speed, logits_all, targets_all = [], [], [], [], [], []
@@ -144,8 +144,8 @@ def losses(model, samples: list[Sample], text_weight: float = 1.0, path_weight: 
             l1_routes.append(l1_route)
             if s.speed_weight != 1.0:
                 extra_speed.append((s.speed_weight - 1.0) * l1_speed)
-            if overspeed_weight != 1.0:
-                extra_speed.append((overspeed_weight - 1.0) * overspeed_l1(speed_wps, s.speed_wps))
+            if s.overspeed_weight != 1.0:
+                extra_speed.append((s.overspeed_weight - 1.0) * overspeed_l1(speed_wps, s.speed_wps))
         logits_all.append(commentary_logits(model, h, t, n_text))
         targets_all.append(s.text_ids)
     logits, targets = torch.cat(logits_all), torch.cat(targets_all)

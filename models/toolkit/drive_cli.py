@@ -147,6 +147,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--overspeed-weight", dest="overspeed_weight", type=float, default=1.0, metavar="W",
                    help="weight of a speed waypoint's L1 where it runs ahead of the expert's: a cautious lower "
                         "quantile instead of the median (drive_train.TrainConfig.overspeed_weight) [1]")
+    t.add_argument("--overspeed-car-m", dest="overspeed_car_m", type=float, default=0.0, metavar="M",
+                   help="only on rows whose nearest car is within M metres (TrainConfig.overspeed_car_m) [0: all]")
     t.add_argument("--slow-weight", dest="slow_weight", type=float, default=1.0, metavar="W",
                    help="weight of the speed waypoints' L1 on the rows where the expert brakes with a car within "
                         "20 m (drive_train.TrainConfig.slow_weight; shards with the expert's terms) [1]")
@@ -239,7 +241,7 @@ def _train(args: argparse.Namespace) -> int:
                     text_speed_from_prompt=args.text_speed_from_prompt, reason_weight=args.reason_weight,
                     aux_weight=args.aux_weight, aux_outputs=args.aux_outputs, aux_until=args.aux_until,
                     slow_weight=args.slow_weight, speed_input_noise=args.speed_input_noise,
-                    overspeed_weight=args.overspeed_weight)
+                    overspeed_weight=args.overspeed_weight, overspeed_car_m=args.overspeed_car_m)
     cfg = _config(args.backbone, args.camera_view, args.vision_layers, args.query_speed)
     summary = run_training(cfg, args.data, args.val, args.out, c, log_path=args.log, summary_path=args.json,
                            progress=args.progress, init_dir=args.init)

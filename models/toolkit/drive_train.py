@@ -104,8 +104,11 @@ class TrainConfig:
     # Weight of a speed waypoint's L1 where it lies ahead of the expert's (the plan faster than the expert's), 1
     # elsewhere: the L1's median becomes a lower quantile, the cautious side of what the frame leaves uncertain (at
     # 3, the 25th percentile). The exit's crashes are plans 1.5-2.5 m/s faster than the expert's beside the car to
-    # let by (reports/exit_crashes.json). 1: symmetric.
+    # let by (reports/exit_crashes.json). 1: symmetric. Every row at 3 crawled the racetrack's bends (33 %).
     overspeed_weight: float = 1.0
+    # > 0: `overspeed_weight` only on the rows whose nearest car (the expert's terms) is within this many metres
+    # (alongside or behind included), the bends keeping the symmetric L1; 0: on every row.
+    overspeed_car_m: float = 0.0
     # CPU bf16 autocast (weights stay fp32): None = only where the CPU has native bf16 matmuls (AMX or AVX512-BF16).
     # Without them PyTorch emulates bf16 and a step is ~15x slower (AMD EPYC, AVX2: 11.2 s vs 0.65 s at batch 8).
     bf16_autocast: bool | None = None
@@ -165,7 +168,8 @@ class SampleMaker:
 
     def __init__(self, model: SimLingoBackbone, *, speed_noise: float = 0.0, speed_noise_rel: float = 0.0,
                  seed: int = 0, text_speed_from_prompt: bool = False, reason_weight: float = 1.0,
-                 aux_outputs: str = "all", slow_weight: float = 1.0, speed_input_noise: float = 0.0):
+                 aux_outputs: str = "all", slow_weight: float = 1.0, speed_input_noise: float = 0.0,
+                 overspeed_weight: float = 1.0, overspeed_car_m: float = 0.0):
         if aux_outputs not in AUX_OUTPUT_SETS:
             raise ValueError(f"aux_outputs: {aux_outputs!r} is not one of {', '.join(AUX_OUTPUT_SETS)}")
         self.model, self.cfg = model, model.cfg
@@ -179,6 +183,7 @@ class SampleMaker:
         self.text_speed_from_prompt = text_speed_from_prompt  # `TrainConfig.text_speed_from_prompt`
         self._rng = np.random.default_rng([seed, 1])  # its own stream: the batch order's stays unchanged
         self.speed_input_noise = speed_input_noise  # `TrainConfig.speed_input_noise`
+        self.overspeed_weight, self.overspeed_car_m = overspeed_weight, overspeed_car_m  # `TrainConfig.overspeed_*`
         self._input_rng = np.random.default_rng([seed, 2])
 
     @property
@@ -243,6 +248,7 @@ class SampleMaker:
             aux=self.aux(data, i),
             speed_weight=self.speed_weight(data, i),
             speed=self.input_speed(float(data.speed[i])),
+            overspeed_weight=self.row_overspeed_weight(data, i),
         )
 
     def speed_weight(self, data: Dataset, i: int) -> float:
@@ -251,6 +257,15 @@ class SampleMaker:
             return 1.0
         slow = slow_rows(data.speed[i:i + 1], data.speed_wps[i:i + 1], data.terms[i:i + 1])[0]
         return self.slow_weight if slow else 1.0
+
+    def row_overspeed_weight(self, data: Dataset, i: int) -> float:
+        """`overspeed_weight`, or with `overspeed_car_m` only on rows with a car that close (else 1)."""
+        if self.overspeed_weight == 1.0 or not self.overspeed_car_m:
+            return self.overspeed_weight
+        if data.terms is None:
+            return 1.0
+        gap = float(data.terms[i, TERMS.index("gap_m")])
+        return self.overspeed_weight if np.isfinite(gap) and abs(gap) < self.overspeed_car_m else 1.0
 
     def aux(self, data: Dataset, i: int) -> torch.Tensor | None:
         """Row `i`'s `aux_targets`, those outside `aux_outputs` set to NaN (not applicable, so not trained)."""
@@ -416,7 +431,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
     make = SampleMaker(model, speed_noise=c.prompt_speed_noise, speed_noise_rel=c.prompt_speed_noise_rel, seed=c.seed,
                        text_speed_from_prompt=c.text_speed_from_prompt, reason_weight=c.reason_weight,
                        aux_outputs=c.aux_outputs, slow_weight=c.slow_weight,
-                       speed_input_noise=c.speed_input_noise)
+                       speed_input_noise=c.speed_input_noise, overspeed_weight=c.overspeed_weight,
+                       overspeed_car_m=c.overspeed_car_m)
     # validation sees the prompts the policy builds
     exact = SampleMaker(model) if make.noisy else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
@@ -443,7 +459,6 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
             batch = order[step * c.batch_size:(step + 1) * c.batch_size]
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 loss = losses(model, [make(data, int(i)) for i in batch], text_weight=c.text_weight,
-                              overspeed_weight=c.overspeed_weight,
                               path_weight=c.path_weight, aux_head=head, aux_weight=aux_weight_at(step, c))
             opt.zero_grad(set_to_none=True)
             loss.total.backward()

@@ -203,7 +203,7 @@ def test_slow_weight_weighs_the_speed_l1_of_the_slow_rows_only():
 
 
 
-def test_overspeed_weight_counts_the_speed_waypoints_ahead_of_the_experts_only():
+def test_overspeed_weight_counts_the_speed_waypoints_ahead_of_the_experts_only_and_can_keep_to_rows_near_a_car():
     target = torch.tensor(np.cumsum(np.full((10, 2), [2.0, 0.0]), axis=0), dtype=torch.float32)  # 8 m/s
     faster, slower = target * 1.5, target * 0.5
     assert float(overspeed_l1(slower, target)) == 0.0
@@ -212,9 +212,15 @@ def test_overspeed_weight_counts_the_speed_waypoints_ahead_of_the_experts_only()
     assert float(overspeed_l1(mixed, target)) == pytest.approx(float((faster - target)[:5].abs().mean(-1).sum()) / 10)
     torch.manual_seed(0)
     model = build_backbone(SMALL)
-    samples = [SampleMaker(model)(toy_dataset(4), i) for i in range(4)]
+    data = toy_dataset(4)
+    gaps = (8.0, -3.0, 40.0, np.nan)  # a car ahead, one alongside, one far, none
+    data = dataclasses.replace(data, terms=np.stack([[g if k == "gap_m" else np.nan for k in TERMS] for g in gaps]))
+    plain = [SampleMaker(model)(data, i) for i in range(4)]
+    every = [SampleMaker(model, overspeed_weight=3.0)(data, i) for i in range(4)]
+    near = [SampleMaker(model, overspeed_weight=3.0, overspeed_car_m=20.0)(data, i) for i in range(4)]
+    assert [s.overspeed_weight for s in every] == [3.0] * 4 and [s.overspeed_weight for s in near] == [3, 3, 1, 1]
     with torch.no_grad():
-        a, b = losses(model, samples), losses(model, samples, overspeed_weight=3.0)
+        a, b = losses(model, plain), losses(model, every)
     assert (a.direct_l1, a.language_l1) == (b.direct_l1, b.language_l1)  # reported unweighted
     assert float(b.total) > float(a.total)  # the untrained model's plans run ahead somewhere: they weigh more
 
