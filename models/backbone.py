@@ -66,6 +66,7 @@ def _hf_config(cfg: BackboneConfig, image_token_id: int) -> InternVLConfig:
 SPEED_MLP_HIDDEN = 64  # query_speed's MLP: 1 → 64 → ReLU → d
 SPEED_SCALE_M_S = 10.0  # its input is the speed over this
 
+
 class SimLingoBackbone(nn.Module):
     """All weights of one backbone. Stages (vision, prefill, decoding) are methods over plain tensors."""
 

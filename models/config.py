@@ -66,8 +66,8 @@ class BackboneConfig:
     tokenizer: str = "general"  # the corpus its BPE merges are learnt on: general | drive (models/tokenizer.py)
     # The 30 action queries carry the ego's speed: an MLP of it (speed_mlp) is added to each, so the speed heads read
     # it as a number as well as from the prompt's text. SimLingo states it only as text ("Current speed: 14.3 m/s"),
-    # which a small model trained with noise on that text learns to ignore altogether (docs/drive_model.md, "The
-    # ego's speed as a number"); False: SimLingo's shape.
+    # which a small model trained with noise on that text learns to ignore altogether (docs/drive_model.md, "Where the
+    # exit crashes, and the ego's speed as a number, tried"); False: SimLingo's shape.
     query_speed: bool = False
     seed: int = 0  # weights are a function of (config, seed)
 

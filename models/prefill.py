@@ -30,14 +30,20 @@ def forward(model, embeds: torch.Tensor, cache: DynamicCache | None = None) -> t
     return out.last_hidden_state[0]
 
 
+def _queries(model, query_embeds: torch.Tensor | None, dtype: torch.dtype) -> torch.Tensor:
+    """(30, d) a frame's action queries in `dtype`: `query_embeds`, or the learnt ones (a backbone without
+    `query_speed`)."""
+    return (model.action_queries if query_embeds is None else query_embeds).to(dtype)
+
+
 def fused_prefill(model, prompt_embeds: torch.Tensor, *, queries: bool = True,
                   query_embeds: torch.Tensor | None = None) -> Prefill:
     """One pass over [prompt ; 30 action queries] that keeps the KV cache: the gate's hidden state and the direct
     action at once. `queries=False` (a frame that will take language whatever the gate says) leaves the queries
     out: they would be cropped from the cache unused, and the action comes after the text. `query_embeds`: the
-    frame's action queries (None: the learnt ones, for a backbone without `query_speed`)."""
+    frame's action queries (`_queries`)."""
     n_prompt = prompt_embeds.shape[0]
-    q = (model.action_queries if query_embeds is None else query_embeds).to(prompt_embeds.dtype)
+    q = _queries(model, query_embeds, prompt_embeds.dtype)
     cache = DynamicCache(config=model.language_model.config)
     if not queries:
         h = forward(model, prompt_embeds, cache)  # (T, d)
@@ -59,7 +65,7 @@ def prompt_cache(model, prefill: Prefill) -> DynamicCache:
 def reference_prefill(model, prompt_embeds: torch.Tensor, query_embeds: torch.Tensor | None = None) -> Prefill:
     """The reference: a prompt-only pass, no cache kept; the action needs a pass of its own."""
     h = forward(model, prompt_embeds)  # (T, d)
-    q = (model.action_queries if query_embeds is None else query_embeds).to(prompt_embeds.dtype)
+    q = _queries(model, query_embeds, prompt_embeds.dtype)
     return Prefill(hidden=h[-1], query_hidden=None, cache=None, prompt_embeds=prompt_embeds, queries=q)
 
 
@@ -67,6 +73,5 @@ def queries_after(model, embeds: torch.Tensor, cache: DynamicCache | None,
                   query_embeds: torch.Tensor | None = None) -> torch.Tensor:
     """Outputs (30, d) at the action queries (`query_embeds`, or the learnt ones) appended after `embeds` (the
     not-yet-cached tail, or all)."""
-    q = model.action_queries if query_embeds is None else query_embeds
-    x = torch.cat([embeds, q.to(embeds.dtype)])
+    x = torch.cat([embeds, _queries(model, query_embeds, embeds.dtype)])
     return forward(model, x, cache)[-model.cfg.num_queries :]

@@ -41,7 +41,7 @@ def crash_kind(fx: float, fy: float) -> str:
 def drive(episode: int, backbone: str, run_seed: int) -> dict:
     import torch
 
-    from bluevla.clients.sim.episode import run_episode
+    from bluevla.clients.sim.episode import collision_party, run_episode
     from bluevla.clients.sim.expert import Expert, ExpertConfig
     from bluevla.clients.sim.scenarios import env_config, get_scenario, make_env, route_id
     from bluevla.models import load_policy
@@ -77,8 +77,8 @@ def drive(episode: int, backbone: str, run_seed: int) -> dict:
         ego = u.vehicle
         if ego.crashed:
             c, s = math.cos(ego.heading), math.sin(ego.heading)
-            hit = min((o for o in u.road.vehicles if o is not ego and o.crashed),
-                      key=lambda o: float(np.linalg.norm(o.position - ego.position)), default=None)
+            party = collision_party(u)  # what the episode loop records the ego hit
+            hit = u.road.vehicles[party[2]] if party is not None and party[0] == "vehicle" else None
             last = steps[-LAST_DECISIONS:]
             row["crash"] = {
                 "ego_speed": round(float(ego.speed), 2),

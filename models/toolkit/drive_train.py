@@ -433,8 +433,8 @@ def train(cfg: BackboneConfig, data: Dataset, c: TrainConfig, *, log_path: Path 
                        aux_outputs=c.aux_outputs, slow_weight=c.slow_weight,
                        speed_input_noise=c.speed_input_noise, overspeed_weight=c.overspeed_weight,
                        overspeed_car_m=c.overspeed_car_m)
-    # validation sees the prompts the policy builds
-    exact = SampleMaker(model) if make.noisy else make
+    # validation sees the prompts (and the speed) the policy builds
+    exact = SampleMaker(model) if make.noisy or make.speed_input_noise else make
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embed" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embed" not in n)]
     head = aux_head(model.cfg.language.hidden_size, c.seed) if c.aux_weight > 0 else None
