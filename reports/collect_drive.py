@@ -6,7 +6,9 @@ Per scenario and mode: success rate, driving score and route completion (from ea
 reports/sim_fairness.json (same run seed, its first N routes); commentary accuracy (eval_text.json) and bench-model
 latencies (bench.json) when present in OUT_DIR; per route, the routes where direct and language outcomes differ;
 per scenario and mode, the routes that did not succeed, with their status and composed score (to compare two
-candidates route by route: the same run seed drives the same traffic).
+candidates route by route: the same run seed drives the same traffic). A run that went on with `--first-episode`
+(another folder, e.g. OUT/drive/exit-language-10) is listed under its mode's `more_routes`, and its routes count
+in the comparison of the modes.
 """
 
 import json
@@ -23,6 +25,7 @@ shipped = report_path.resolve() == (here / "drive_model.json").resolve()
 served: dict = {}
 fair = json.loads((here / "sim_fairness.json").read_text())["scenarios"]
 table: dict = {}
+runs: dict = {}
 per_route: dict = {}
 for summary_path in sorted(out.glob("*/*/summary.json")):
     summary = json.loads(summary_path.read_text())
@@ -34,7 +37,8 @@ for summary_path in sorted(out.glob("*/*/summary.json")):
     label = summary_path.parent.parent.name  # drive: the trained preset; tiny: the random one (direct mode)
     if label != "drive":
         mode = f"{label}-random-{mode}"
-    table.setdefault(scenario, {})[mode] = {
+    first = min(int(r["route_id"].rsplit("_", 1)[-1]) for r in records)
+    runs.setdefault((scenario, mode), []).append((first, {
         "success_rate": summary["success_rate"], "driving_score": summary["driving_score"],
         "route_completion": sum(completion) / len(completion), "episodes": len(records), "seed": summary["seed"],
         "statuses": dict(Counter(r["status"] for r in records)),
@@ -42,9 +46,16 @@ for summary_path in sorted(out.glob("*/*/summary.json")):
         "server_latency_ms": summary["server_latency_ms"],  # the policy alone; client = + queue behind 3 sims
         "failed_routes": {r["route_id"].rsplit("_", 1)[-1]: [r["status"], round(r["scores"]["score_composed"], 1)]
                           for r in records if not is_success(r["status"], r["infractions"])},
-    }
+    }))
     for r in records if label == "drive" else ():
         per_route.setdefault(scenario, {}).setdefault(r["route_id"], {})[mode] = r["status"]
+for (scenario, mode), found in runs.items():  # a run from route 0, and any that went on with --first-episode
+    (_, row), *more = sorted(found, key=lambda run: run[0])
+    if more:
+        row["more_routes"] = [{"first_route": first, **{k: run[k] for k in ("success_rate", "driving_score",
+                                                                           "episodes", "failed_routes")}}
+                              for first, run in more]
+    table.setdefault(scenario, {})[mode] = row
 for scenario, row in table.items():
     for policy in ("expert", "lane-keeper"):
         if policy in fair.get(scenario, {}):
