@@ -173,9 +173,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("reproduce", help="the shipped drive weights from scratch: collect the recipe's routes, train "
                                          "from its seed, fine-tune on the racetrack's close starts too, two DAgger "
-                                         "rounds on the exit, ship (here: 20-28 min collection + 10 min the rounds' "
-                                         "own, 33 + ~12 + 2 x 6 min training with native bf16, 61 + 20 + 2 x 12 min "
-                                         "without)")
+                                         "rounds on the exit, a cautious speed near a car, ship (here: 20-28 min "
+                                         "collection + 10 min the rounds' own, 33 + ~12 + 3 x 6 min training with "
+                                         "native bf16, 61 + 20 + 3 x 12 min without)")
     r.add_argument("--work", type=Path, required=True, metavar="DIR",
                    help="shards (DIR/data, DIR/val; kept when already collected), loss log and summary")
     r.add_argument("--out", type=Path, required=True, metavar="DIR", help="backbone directory to write")
@@ -202,8 +202,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--no-finetune", dest="finetune", action="store_false",
                    help="the first training only (the recipe before the fine-tune, 2026-12-22)")
     r.add_argument("--no-dagger", dest="dagger", action="store_false",
-                   help="stop after the fine-tune, without the recipe's two DAgger rounds on the exit (the weights "
-                        "shipped 2026-12-23 to 12-24: docs/drive_model.md)")
+                   help="without the recipe's two DAgger rounds on the exit (with --no-cautious: the weights "
+                        "shipped 2026-12-23 to 12-24, docs/drive_model.md)")
+    r.add_argument("--no-cautious", dest="cautious", action="store_false",
+                   help="stop after the DAgger rounds, without the last training's cautious speed near a car (the "
+                        "weights shipped 2026-12-24 to 12-25: docs/drive_model.md)")
     _view_option(r)
     _expert_option(r)
     r.add_argument("--no-progress", dest="progress", action="store_false")
@@ -256,7 +259,8 @@ def _print_summary(summary: dict) -> int:
 
 def _recipe(args: argparse.Namespace):
     """The shipped recipe with reproduce's overrides (steps, scenarios, training seeds, training seed, buckets, EMA,
-    learning rate, warm-up, prompt-speed noise, the labelling expert; the fine-tune's steps, or none; DAgger rounds)."""
+    learning rate, warm-up, prompt-speed noise, the labelling expert; the fine-tune's steps, or none; DAgger rounds;
+    the cautious last training)."""
     import dataclasses
 
     from bluevla.models.toolkit.drive_ship import SHIPPED_RECIPE
@@ -275,7 +279,9 @@ def _recipe(args: argparse.Namespace):
     if finetune and args.finetune_steps is not None:
         finetune = dataclasses.replace(finetune, train=dataclasses.replace(finetune.train, steps=args.finetune_steps))
     dagger = recipe.dagger if args.dagger else ()
-    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert), finetune=finetune, dagger=dagger)
+    cautious = recipe.cautious if args.cautious else None
+    return dataclasses.replace(recipe, train=train, expert=_expert(args.expert), finetune=finetune, dagger=dagger,
+                               cautious=cautious)
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -67,6 +67,14 @@ class DaggerRound:
         path_weight=3.0))
 
 
+# The last training of the shipped weights (docs/drive_model.md, "The cautious speed near a car: shipped"): 600 steps
+# from the last DAgger round's weights on every shard so far, its settings, plus a speed waypoint planned ahead of
+# the expert's weighing 3x on rows whose nearest car is within 20 m, so that near a car the model learns a cautious
+# quantile of the expert's speed (the racetrack's close starts, rear-ends before) and elsewhere its median
+CAUTIOUS_NEAR_CARS = TrainConfig(steps=600, batch_size=16, lr=3e-4, warmup_steps=30, seed=0, log_every=25,
+                                 prompt_speed_noise=4.0, path_weight=3.0, overspeed_weight=3.0, overspeed_car_m=20.0)
+
+
 # The two rounds that made the shipped weights (docs/drive_model.md, "DAgger on the exit";
 # reports/drive_dagger_exit.json): the fine-tuned weights drive exit seeds 100-159, then round 1's drive 160-219
 DAGGER_EXIT_ROUNDS: tuple[DaggerRound, ...] = (DaggerRound(), DaggerRound(routes=(("exit", tuple(range(160, 220))),)))
@@ -76,7 +84,7 @@ DAGGER_EXIT_ROUNDS: tuple[DaggerRound, ...] = (DaggerRound(), DaggerRound(routes
 class Recipe:
     """How the shipped `drive` weights are made (docs/drive_model.md): expert routes `episode = seed` of each
     scenario for the training and held-out seeds, one training from `train.seed`, then `finetune` from its
-    weights, then the `dagger` rounds from the fine-tune's."""
+    weights, then the `dagger` rounds from the fine-tune's, then the `cautious` training from the last round's."""
 
     scenarios: tuple[str, ...] = ("highway", "merge", "racetrack", "exit")
     train_seeds: tuple[int, ...] = tuple(range(60))
@@ -94,6 +102,9 @@ class Recipe:
     # then DAgger rounds, each driven by the weights before it (none: the fine-tune is what ships, as it did
     # until 2026-12-24): two on the exit, whose lane changes the model started beside the car it had to let by
     dagger: tuple[DaggerRound, ...] = DAGGER_EXIT_ROUNDS
+    # then one more training on everything collected, from the weights so far (None: the last round is what ships,
+    # as it did until 2026-12-25): the cautious speed near a car
+    cautious: TrainConfig | None = CAUTIOUS_NEAR_CARS
 
 
 SHIPPED_LABELS = ExpertConfig(merging_leaders=False, name_alongside=False)
@@ -163,15 +174,15 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
             continue
         collect(list(scenarios), list(seeds), folder, cfg.camera_size, workers=workers, progress=progress,
                 camera_view=cfg.camera_view, expert=recipe.expert)
-    n_dagger = len(recipe.dagger)
-    first_out = work_dir / "base" if ft or n_dagger else out_dir
+    n_dagger, cautious = len(recipe.dagger), recipe.cautious
+    first_out = work_dir / "base" if ft or n_dagger or cautious else out_dir
     summary = run_training(cfg, work_dir / "data", work_dir / "val", first_out, recipe.train,
                            log_path=work_dir / "train_log.jsonl", summary_path=None, progress=progress)
     data, last_out = [work_dir / "data"], first_out
     if ft:
         base = summary
         data += [work_dir / name for name, _, _ in extra]
-        last_out = work_dir / "finetune" if n_dagger else out_dir
+        last_out = work_dir / "finetune" if n_dagger or cautious else out_dir
         summary = run_training(cfg, data, work_dir / "val", last_out, ft.train,
                                log_path=work_dir / "finetune_log.jsonl", progress=progress, init_dir=first_out)
         summary["base"] = {k: base[k] for k in ("first", "last", "train_minutes", "validation") if k in base}
@@ -184,16 +195,25 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
                 collect([scenario], list(seeds), folder, cfg.camera_size, workers=workers, driver=str(last_out),
                         progress=progress, camera_view=cfg.camera_view, expert=recipe.expert)
             data.append(folder)
-        out = out_dir if i == n_dagger else work_dir / f"dagger{i}"
-        summary = run_training(cfg, data, work_dir / "val", out, rnd.train, log_path=work_dir / f"dagger{i}_log.jsonl",
-                               progress=progress, init_dir=last_out)
-        summary["before"] = {k: before[k] for k in ("init", "last", "train_minutes", "validation") if k in before}
-        if "base" in before:
-            summary["base"] = before["base"]
+        out = out_dir if i == n_dagger and not cautious else work_dir / f"dagger{i}"
+        summary = _went_on(run_training(cfg, data, work_dir / "val", out, rnd.train, progress=progress,
+                                        log_path=work_dir / f"dagger{i}_log.jsonl", init_dir=last_out), before)
         last_out = out
+    if cautious:
+        summary = _went_on(run_training(cfg, data, work_dir / "val", out_dir, cautious, progress=progress,
+                                        log_path=work_dir / "cautious_log.jsonl", init_dir=last_out), summary)
     summary["recipe"] = {**dataclasses.asdict(recipe), "train": dataclasses.asdict(recipe.train),
-                         "finetune": dataclasses.asdict(ft) if ft else None}
+                         "finetune": dataclasses.asdict(ft) if ft else None,
+                         "cautious": dataclasses.asdict(cautious) if cautious else None}
     (work_dir / "train.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _went_on(summary: dict[str, Any], before: dict[str, Any]) -> dict[str, Any]:
+    """A training's summary that went on from `before`'s weights: what it went on from, and the first training's."""
+    summary["before"] = {k: before[k] for k in ("init", "last", "train_minutes", "validation") if k in before}
+    if "base" in before:
+        summary["base"] = before["base"]
     return summary
 
 

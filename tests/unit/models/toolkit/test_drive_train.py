@@ -547,19 +547,23 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     quick = TrainConfig(steps=3, batch_size=4, lr=1e-3, warmup_steps=1, seed=0, log_every=1, bf16_autocast=False)
     recipe = Recipe(scenarios=("highway",), train_seeds=(0,), val_seeds=(90,), train=quick,
                     finetune=Finetune(routes=(("highway", (1,)),), train=dataclasses.replace(quick, steps=2)),
-                    dagger=(DaggerRound(routes=(("highway", (2,)),), train=dataclasses.replace(quick, steps=2)),))
+                    dagger=(DaggerRound(routes=(("highway", (2,)),), train=dataclasses.replace(quick, steps=2)),),
+                    cautious=dataclasses.replace(quick, steps=2, overspeed_weight=3.0, overspeed_car_m=20.0))
     work, out = tmp_path / "work", tmp_path / "drive"
     summary = reproduce(SMALL, work, out, recipe, progress=False)
     # the fine-tune went on from the first training's weights, on both folders of shards
-    assert summary["before"]["init"] == str(work / "base") and (work / "base" / "model.safetensors").is_file()
+    assert (work / "base" / "model.safetensors").is_file() and (work / "finetune" / "model.safetensors").is_file()
     assert summary["data"][:2] == [str(work / "data"), str(work / "extra_highway")]
     assert (work / "extra_highway" / "highway_s001.npz").is_file()
-    assert summary["base"]["last"]["step"] == 2 and summary["before"]["last"]["step"] == 1
-    assert len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
-    # then the DAgger round: the fine-tuned weights drove its route, and the shipped training went on from them
+    assert summary["base"]["last"]["step"] == 2 and len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
+    # then the DAgger round: the fine-tuned weights drove its route, and its training went on from them
     dagger = work / "dagger1_highway"
-    assert summary["init"] == str(work / "finetune") and summary["data"][2:] == [str(dagger)]
-    assert summary["last"]["step"] == 1 and len((work / "dagger1_log.jsonl").read_text().splitlines()) == 2
+    assert summary["before"]["init"] == str(work / "finetune") and summary["data"][2:] == [str(dagger)]
+    assert summary["before"]["last"]["step"] == 1 and len((work / "dagger1_log.jsonl").read_text().splitlines()) == 2
+    # and the shipped training went on from the round's weights on the same shards, cautious near a car
+    assert summary["init"] == str(work / "dagger1") and (work / "dagger1" / "model.safetensors").is_file()
+    assert summary["recipe"]["cautious"]["overspeed_weight"] == 3.0
+    assert summary["last"]["step"] == 1 and len((work / "cautious_log.jsonl").read_text().splitlines()) == 2
     drove = json.loads((dagger / "collect.json").read_text())
     assert drove["driver"] == str(work / "finetune") and drove["noise"] is None
     assert drove["driver_sha256"] == weights_sha256(work / "finetune") != weights_sha256(work / "base")
@@ -626,7 +630,7 @@ def test_the_shipped_recipe_is_what_trained_the_shipped_weights_on_disjoint_seed
         assert not extra & set(SHIPPED_RECIPE.train_seeds + SHIPPED_RECIPE.val_seeds) and max(extra) < EVAL_SEED_FLOOR
 
 
-def test_the_shipped_weights_are_what_the_recipes_dagger_rounds_made_and_what_their_report_measured():
+def test_the_shipped_weights_are_what_the_recipes_dagger_rounds_and_cautious_training_made():
     from pathlib import Path
 
     from bluevla.models.backbone import WEIGHTS_ROOT
@@ -645,10 +649,15 @@ def test_the_shipped_weights_are_what_the_recipes_dagger_rounds_made_and_what_th
         assert measured["collected"]["scenarios"][scenario]["routes"] == len(seeds)
         assert not set(seeds) & used and max(seeds) < EVAL_SEED_FLOOR  # disjoint from training, held-out, evaluation
         used |= set(seeds)
-    shipped = measured_rounds[-1]  # the last round's weights are the package's, in the drive preset's shape
-    package = WEIGHTS_ROOT / "drive"
-    assert (root / shipped["kept_in"]).resolve() == package.resolve()
-    assert weights_sha256(package) == shipped["weights_sha256"]
+    # the last round's weights went on into the cautious training, whose weights are the package's
+    cautious = json.loads((root / "reports" / "drive_cautious.json").read_text())
+    assert cautious["training"]["init_weights_sha256"] == measured_rounds[-1]["weights_sha256"]
+    config, recipe = dict(cautious["training"]["config"]), dataclasses.asdict(SHIPPED_RECIPE.cautious)
+    assert recipe.pop("bf16_autocast") is None and isinstance(config.pop("bf16_autocast"), bool)
+    assert recipe == {k: config.get(k, defaults[k]) for k in recipe}
+    package = WEIGHTS_ROOT / "drive"  # in the drive preset's shape
+    assert (root / cautious["kept_in"]).resolve() == package.resolve()
+    assert weights_sha256(package) == cautious["weights_sha256"]
     assert BackboneConfig.from_dict(json.loads((package / "bluevla_backbone.json").read_text())) == DRIVE
 
 
@@ -727,6 +736,10 @@ def test_reproduce_takes_another_training_seed_and_keeps_the_rest_of_the_recipe(
     assert [r.routes for r in dagger] == [(("exit", tuple(range(100, 160))),), (("exit", tuple(range(160, 220))),)]
     assert all(r.train.steps == 600 for r in dagger)
     assert _recipe(build_parser().parse_args([*base, "--no-dagger"])) == dataclasses.replace(SHIPPED_RECIPE, dagger=())
+    cautious = SHIPPED_RECIPE.cautious  # then 600 steps with the cautious speed near a car; --no-cautious skips them
+    assert (cautious.steps, cautious.overspeed_weight, cautious.overspeed_car_m) == (600, 3.0, 20.0)
+    assert _recipe(build_parser().parse_args([*base, "--no-cautious"])) == dataclasses.replace(SHIPPED_RECIPE,
+                                                                                             cautious=None)
 
 
 def test_slow_merges_are_the_merge_routes_stuck_behind_a_slower_car():
