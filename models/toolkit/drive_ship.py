@@ -71,8 +71,7 @@ class DaggerRound:
 # from the last DAgger round's weights on every shard so far, its settings, plus a speed waypoint planned ahead of
 # the expert's weighing 3x on rows whose nearest car is within 20 m, so that near a car the model learns a cautious
 # quantile of the expert's speed (the racetrack's close starts, rear-ends before) and elsewhere its median
-CAUTIOUS_NEAR_CARS = TrainConfig(steps=600, batch_size=16, lr=3e-4, warmup_steps=30, seed=0, log_every=25,
-                                 prompt_speed_noise=4.0, path_weight=3.0, overspeed_weight=3.0, overspeed_car_m=20.0)
+CAUTIOUS_NEAR_CARS = dataclasses.replace(DaggerRound().train, overspeed_weight=3.0, overspeed_car_m=20.0)
 
 
 # The two rounds that made the shipped weights (docs/drive_model.md, "DAgger on the exit";
@@ -210,8 +209,10 @@ def reproduce(cfg: BackboneConfig, work_dir: Path, out_dir: Path, recipe: Recipe
 
 
 def _went_on(summary: dict[str, Any], before: dict[str, Any]) -> dict[str, Any]:
-    """A training's summary that went on from `before`'s weights: what it went on from, and the first training's."""
+    """A training's summary that went on from `before`'s weights: what it went on from, the first training's, and
+    `inits`: the weights each training after the first went on from, in order."""
     summary["before"] = {k: before[k] for k in ("init", "last", "train_minutes", "validation") if k in before}
+    summary["inits"] = before.get("inits", [before["init"]]) + [summary["init"]]
     if "base" in before:
         summary["base"] = before["base"]
     return summary

@@ -552,7 +552,8 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     work, out = tmp_path / "work", tmp_path / "drive"
     summary = reproduce(SMALL, work, out, recipe, progress=False)
     # the fine-tune went on from the first training's weights, on both folders of shards
-    assert (work / "base" / "model.safetensors").is_file() and (work / "finetune" / "model.safetensors").is_file()
+    assert summary["inits"][0] == str(work / "base") and (work / "base" / "model.safetensors").is_file()
+    assert (work / "finetune" / "model.safetensors").is_file()
     assert summary["data"][:2] == [str(work / "data"), str(work / "extra_highway")]
     assert (work / "extra_highway" / "highway_s001.npz").is_file()
     assert summary["base"]["last"]["step"] == 2 and len((work / "finetune_log.jsonl").read_text().splitlines()) == 2
@@ -562,6 +563,7 @@ def test_reproduce_collects_trains_and_ships_and_keeps_collected_shards(tmp_path
     assert summary["before"]["last"]["step"] == 1 and len((work / "dagger1_log.jsonl").read_text().splitlines()) == 2
     # and the shipped training went on from the round's weights on the same shards, cautious near a car
     assert summary["init"] == str(work / "dagger1") and (work / "dagger1" / "model.safetensors").is_file()
+    assert summary["inits"] == [str(work / "base"), str(work / "finetune"), str(work / "dagger1")]
     assert summary["recipe"]["cautious"]["overspeed_weight"] == 3.0
     assert summary["last"]["step"] == 1 and len((work / "cautious_log.jsonl").read_text().splitlines()) == 2
     drove = json.loads((dagger / "collect.json").read_text())
